@@ -1,0 +1,238 @@
+"""The `puppeteer3d` command: serve the API (+ workers), run one worker, or rig/animate/inspect/convert in-process."""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _serve(args) -> int:
+    import uvicorn
+
+    from api.app import create_app
+    from services.pipeline.backend import open_backend
+    from services.settings import Settings
+    from workers.sweeper import run_forever
+
+    settings = Settings()
+    backend = open_backend(settings)
+    if backend.store.has_api_keys():
+        print("API keys are configured: every request needs 'Authorization: Bearer <key>'.", flush=True)
+    else:
+        print("No API keys configured: every request is accepted as the single local tenant "
+              "(create one with `puppeteer3d keys create TENANT`).", flush=True)
+    print(f"job store: {settings.effective_database_url.split('@')[-1]}; blobs: "
+          f"{settings.s3_endpoint_url or settings.blob_dir}; broker: {'redis' if settings.redis_url else settings.broker_dir}",
+          flush=True)
+    workers = []
+    if not args.no_workers:
+        from services.pipeline.flow import QUEUES
+
+        for q in QUEUES:
+            workers.append(subprocess.Popen([sys.executable, "-m", "api.cli", "worker", "--queue", q], cwd=REPO,
+                                            env={**os.environ, "PUPPETEER3D_DATA_DIR": str(settings.data_dir)}))
+    from workers.tasks import enqueue
+
+    stop = threading.Event()
+    threading.Thread(target=run_forever, args=(backend, enqueue, stop), daemon=True).start()
+    try:
+        uvicorn.run(create_app(settings, backend=backend), host=args.host, port=args.port, log_level="warning")
+    finally:
+        stop.set()
+        for w in workers:
+            w.send_signal(signal.SIGTERM)
+        for w in workers:
+            try:
+                w.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                w.kill()
+    return 0
+
+
+def _worker(args) -> int:
+    from workers.tasks import app
+
+    argv = ["worker", "-Q", args.queue, "-n", f"{args.queue}@%h", "-c", str(args.concurrency), "-O", "fair",
+            "--loglevel", args.loglevel, "--pool", args.pool]
+    app.worker_main(argv)
+    return 0
+
+
+def _sweeper(args) -> int:
+    from services.pipeline.backend import open_backend
+    from services.settings import Settings
+    from workers.sweeper import run_forever
+    from workers.tasks import enqueue
+
+    run_forever(open_backend(Settings()), enqueue, threading.Event())
+    return 0
+
+
+def _rig(args) -> int:
+    from services.assets.glb_writer import write_glb
+    from services.assets.mesh_io import load_mesh
+    from services.pipeline.rigging import rig_mesh
+
+    mesh = load_mesh(args.mesh)
+    rig = rig_mesh(mesh, args.skeleton, args.skin, max_joints=args.max_joints)
+    write_glb(mesh, rig, args.output, influences=args.influences)
+    print(f"{args.output}: {len(mesh.vertices)} vertices, {rig.num_joints} joints")
+    return 0
+
+
+def _animate(args) -> int:
+    from services.animation.api import animate
+    from services.assets.glb_writer import write_glb
+    from services.assets.gltf_reader import read_skinned
+
+    asset = read_skinned(args.rigged)
+    from tqdm import tqdm
+
+    with tqdm(total=100, unit="%", desc="animate") as bar:
+        def progress(p):
+            bar.update(max(0, int(p) - bar.n))
+
+        motion, report, preview = animate(asset.mesh, asset.rig, args.video, camera=args.camera, fps=args.fps,
+                                          max_seconds=args.max_seconds, progress=progress)
+    write_glb(asset.mesh, asset.rig, args.output, motion=motion)
+    out = Path(args.output)
+    out.with_suffix(".preview.mp4").write_bytes(preview)
+    out.with_suffix(".report.json").write_text(json.dumps(report, indent=2))
+    print(f"{out}: {motion.num_frames} frames at {motion.fps:g} fps; preview {out.with_suffix('.preview.mp4')}")
+    return 0
+
+
+def _inspect(args) -> int:
+    from services.assets.inspect import inspect_file
+
+    report = inspect_file(args.file)
+    print(json.dumps(report, indent=2, default=str))
+    return 1 if report.get("problems") and args.strict else 0
+
+
+def _convert(args) -> int:
+    from services.assets.convert import convert
+
+    convert(args.input, args.output, rig_txt=args.rig)
+    print(args.output)
+    return 0
+
+
+def _keys(args) -> int:
+    from services.pipeline.backend import open_backend
+    from services.settings import Settings
+
+    store = open_backend(Settings()).store
+    store.ensure_tenant(args.tenant)
+    print(store.create_api_key(args.tenant).secret)
+    return 0
+
+
+def _data_build(args) -> int:
+    from services.data.build import build_dataset
+
+    sources = args.sources or [str(REPO.parent / "shared" / "data" / "rigged")]
+    manifest = build_dataset(args.out, sources, args.procedural, seed=args.seed, workers=args.workers)
+    print(json.dumps({k: v for k, v in manifest.items() if not isinstance(v, (list, dict))}, indent=2))
+    return 0
+
+
+def _demo(args) -> int:
+    from api.demo import run_demo
+
+    return run_demo(Path(args.out))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="puppeteer3d", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+    s = sub.add_parser("serve", help="run the API and one worker per queue")
+    s.add_argument("--host", default="127.0.0.1")
+    s.add_argument("--port", type=int, default=8000)
+    s.add_argument("--no-workers", action="store_true")
+    s.set_defaults(fn=_serve)
+    s = sub.add_parser("worker", help="run one Celery worker")
+    s.add_argument("--queue", required=True, choices=["skeleton", "skin", "animate"])
+    s.add_argument("--concurrency", type=int, default=1)
+    s.add_argument("--pool", default="prefork", choices=["prefork", "solo", "threads"])
+    s.add_argument("--loglevel", default="WARNING")
+    s.set_defaults(fn=_worker)
+    s = sub.add_parser("sweeper", help="re-enqueue jobs whose messages vanished and delete expired jobs")
+    s.set_defaults(fn=_sweeper)
+    s = sub.add_parser("rig", help="rig a mesh in-process (no server)")
+    s.add_argument("mesh")
+    s.add_argument("-o", "--output", required=True)
+    s.add_argument("--skeleton", default="auto", choices=["auto", "model", "geometric"])
+    s.add_argument("--skin", default="auto", choices=["auto", "model", "geometric"])
+    s.add_argument("--max-joints", type=int, default=64)
+    s.add_argument("--influences", type=int, default=4, choices=[4, 8])
+    s.set_defaults(fn=_rig)
+    s = sub.add_parser("animate", help="animate a rigged GLB from a video in-process")
+    s.add_argument("rigged")
+    s.add_argument("video")
+    s.add_argument("-o", "--output", required=True)
+    s.add_argument("--camera", default="auto")
+    s.add_argument("--fps", type=float, default=10)
+    s.add_argument("--max-seconds", type=float, default=5)
+    s.set_defaults(fn=_animate)
+    s = sub.add_parser("inspect", help="print a mesh/rig file's contents and problems")
+    s.add_argument("file")
+    s.add_argument("--strict", action="store_true", help="exit 1 when problems are found")
+    s.set_defaults(fn=_inspect)
+    s = sub.add_parser("convert", help="convert, e.g. OBJ + RigNet txt -> rigged GLB")
+    s.add_argument("input")
+    s.add_argument("output")
+    s.add_argument("--rig", help="RigNet rig.txt for an OBJ input")
+    s.set_defaults(fn=_convert)
+    s = sub.add_parser("keys", help="API keys")
+    ks = s.add_subparsers(dest="keys_command", required=True)
+    k = ks.add_parser("create", help="create a key for TENANT and print it once")
+    k.add_argument("tenant")
+    k.set_defaults(fn=_keys)
+    s = sub.add_parser("data", help="training data")
+    ds = s.add_subparsers(dest="data_command", required=True)
+    d = ds.add_parser("build", help="build training/validation shards from rigged assets + procedural creatures")
+    d.add_argument("--out", required=True)
+    d.add_argument("--sources", nargs="*", help="folders or files of rigged assets (default ../shared/data/rigged)")
+    d.add_argument("--procedural", type=int, default=2000, help="number of procedural creatures")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--workers", type=int, default=2)
+    d.set_defaults(fn=_data_build)
+    # `eval` has its own parser (services.eval.evaluate.main); main() hands it the rest of the command line.
+    sub.add_parser("eval", help="score skeletons or skin weights with the paper's protocol (see `eval -h`)")
+    s = sub.add_parser("demo", help="start the service, rig the bundled example through it, print the outputs")
+    s.add_argument("--out", default="out/demo")
+    s.set_defaults(fn=_demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["eval"]:
+        from services.eval.evaluate import main as eval_main
+
+        return eval_main(argv[1:])
+    args = build_parser().parse_args(argv)
+    try:
+        return args.fn(args)
+    except KeyboardInterrupt:
+        return 130
+    except Exception as exc:
+        code = getattr(exc, "code", None)
+        if code is None or not isinstance(exc, ValueError):
+            raise
+        print(f"error [{code}]: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

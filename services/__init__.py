@@ -1,0 +1,1 @@
+"""Puppeteer3D engines: importable and usable without HTTP or Celery."""

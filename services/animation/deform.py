@@ -1,0 +1,105 @@
+"""Posed surface points: FK from :mod:`services.rig.kinematics`, then skinning with each point's top-k joints.
+
+A surface point is a vertex or a barycentric point on a face; its rest position and skin weights are the
+barycentric blends of its face's vertices. Keeping only the k largest weights per point makes skinning cost
+O(points * k) instead of O(points * joints), which is what lets every frame be posed at every iteration.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from services.rig.kinematics import forward_kinematics, quat_to_matrix, skinning_transforms
+
+
+@dataclass
+class SurfacePoints:
+    """rest (N, 3) float32; joint (N, K) int64 indices; weight (N, K) float32, rows summing to 1."""
+
+    rest: torch.Tensor
+    joint: torch.Tensor
+    weight: torch.Tensor
+
+    @property
+    def count(self) -> int:
+        return int(self.rest.shape[0])
+
+    @classmethod
+    def on_faces(cls, vertices: np.ndarray, faces: np.ndarray, weights: np.ndarray, face: np.ndarray,
+                 bary: np.ndarray, k: int = 4) -> "SurfacePoints":
+        """vertices (V, 3), faces (F, 3), weights (V, J), face (N,) indices, bary (N, 3) -> N points."""
+        corners = faces[face]  # (N, 3)
+        rest = np.einsum("nc,ncd->nd", bary, vertices[corners])
+        w = np.einsum("nc,ncj->nj", bary, weights[corners])
+        return cls._build(rest, w, k)
+
+    @classmethod
+    def at_vertices(cls, vertices: np.ndarray, weights: np.ndarray, index: np.ndarray, k: int = 4) -> "SurfacePoints":
+        """The vertices ``index`` (N,) themselves."""
+        return cls._build(vertices[index], weights[index], k)
+
+    @classmethod
+    def _build(cls, rest: np.ndarray, w: np.ndarray, k: int) -> "SurfacePoints":
+        k = min(k, w.shape[1])
+        idx = np.argsort(-w, axis=1, kind="stable")[:, :k]
+        top = np.take_along_axis(w, idx, axis=1)
+        top /= top.sum(axis=1, keepdims=True).clip(1e-12)
+        return cls(torch.as_tensor(rest, dtype=torch.float32), torch.as_tensor(idx, dtype=torch.long),
+                   torch.as_tensor(top, dtype=torch.float32))
+
+
+def max_influences(weights: np.ndarray, tol: float = 1e-6) -> int:
+    """Largest number of non-zero weights on one vertex of weights (V, J)."""
+    return int((weights > tol).sum(axis=1).max())
+
+
+def sample_faces(vertices: np.ndarray, faces: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Area-weighted uniform samples on the surface: (face (n,) int64, bary (n, 3) float64)."""
+    tri = vertices[faces]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    face = rng.choice(len(faces), size=n, p=area / area.sum())
+    r1, r2 = rng.random(n), rng.random(n)
+    s = np.sqrt(r1)
+    bary = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
+    return face.astype(np.int64), bary
+
+
+def joint_transforms(joints: torch.Tensor, parents: list[int], quaternions: torch.Tensor,
+                     root_translation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """quaternions (T, J, 4) xyzw local, root_translation (T, 3) ->
+    (R (T, J, 3, 3), t (T, J, 3) rest-to-posed skinning transforms, posed joints (T, J, 3))."""
+    grot, gpos = forward_kinematics(joints, parents, quat_to_matrix(quaternions), root_translation)
+    R, t = skinning_transforms(joints, grot, gpos)
+    return R, t, gpos
+
+
+def skin(points: SurfacePoints, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """Posed points (T, N, 3) from skinning transforms R (T, J, 3, 3), t (T, J, 3).
+
+    The per-point blend of the joints' [R | t] is an ``embedding_bag`` (weighted sum of K rows of a (J, T*12)
+    table): about 20x faster than indexing on the CPU, backward included.
+    """
+    T, J = R.shape[:2]
+    table = torch.cat([R, t.unsqueeze(-1)], dim=-1).permute(1, 0, 2, 3).reshape(J, T * 12)
+    A = F.embedding_bag(points.joint, table, per_sample_weights=points.weight, mode="sum")
+    A = A.reshape(-1, T, 3, 4)  # (N, T, 3, 4)
+    h = torch.cat([points.rest, torch.ones_like(points.rest[:, :1])], dim=1)  # homogeneous (N, 4)
+    return (A * h[:, None, None, :]).sum(-1).transpose(0, 1)
+
+
+def pose_mesh(vertices: np.ndarray, weights: np.ndarray, joints: np.ndarray, parents, rotations: np.ndarray,
+              root_translation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact LBS of every vertex for every frame, without gradients.
+
+    vertices (V, 3), weights (V, J), joints (J, 3), rotations (T, J, 4) xyzw, root_translation (T, 3) ->
+    (posed vertices (T, V, 3), posed joints (T, J, 3)) float32.
+    """
+    pts = SurfacePoints.at_vertices(vertices, weights, np.arange(len(vertices)), k=max_influences(weights))
+    with torch.no_grad():
+        R, t, pj = joint_transforms(torch.as_tensor(joints, dtype=torch.float32), list(map(int, parents)),
+                                    torch.as_tensor(rotations, dtype=torch.float32),
+                                    torch.as_tensor(root_translation, dtype=torch.float32))
+        return skin(pts, R, t).numpy(), pj.numpy()

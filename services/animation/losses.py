@@ -1,0 +1,82 @@
+"""Loss terms of the motion optimiser: 2-D tracks, optical flow, and the paper's temporal priors.
+
+Quaternions are xyzw. For the temporal priors the rotation angle between unit quaternions a and b is measured by
+the chordal form 4 (1 - <a, b>^2) = 4 sin^2(theta / 2), which equals theta^2 to second order and, unlike arccos,
+has a gradient everywhere.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def charbonnier(residual: torch.Tensor, eps: float) -> torch.Tensor:
+    """residual (..., 2) -> (...,) sqrt(|r|^2 + eps^2) - eps: quadratic below eps pixels, linear above."""
+    return (residual.pow(2).sum(-1) + eps * eps).sqrt() - eps
+
+
+def track_term(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, eps: float = 1.0) -> torch.Tensor:
+    """pred, target (T, N, 2) pixels; valid (T, N) bool -> () mean Charbonnier distance over valid entries."""
+    w = valid.to(pred.dtype)
+    return (charbonnier(pred - target, eps) * w).sum() / w.sum().clamp_min(1.0)
+
+
+def flow_term(pred: torch.Tensor, flow: torch.Tensor, visible: torch.Tensor, eps: float = 1.0) -> torch.Tensor:
+    """Projected displacement versus measured optical flow.
+
+    pred (T, N, 2) pixels at the flow's resolution; flow (T-1, 2, H, W) forward flow (frame t to t+1);
+    visible (T-1, N) bool, points seen in frame t. Returns () mean Charbonnier residual in pixels.
+    """
+    H, W = flow.shape[-2:]
+    p = pred[:-1]
+    grid = torch.stack([p[..., 0] * (2.0 / (W - 1)) - 1.0, p[..., 1] * (2.0 / (H - 1)) - 1.0], dim=-1)
+    measured = F.grid_sample(flow, grid.unsqueeze(1), mode="bilinear", padding_mode="border", align_corners=True)
+    measured = measured[:, :, 0].transpose(1, 2)  # (T-1, N, 2)
+    return track_term(pred[1:] - p, measured, visible, eps)
+
+
+def quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton product of xyzw quaternions (..., 4) x (..., 4) -> (..., 4)."""
+    ax, ay, az, aw = a.unbind(-1)
+    bx, by, bz, bw = b.unbind(-1)
+    return torch.stack([
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
+    ], dim=-1)
+
+
+def quat_conj(q: torch.Tensor) -> torch.Tensor:
+    """(..., 4) xyzw -> conjugate (the inverse of a unit quaternion)."""
+    return torch.cat([-q[..., :3], q[..., 3:]], dim=-1)
+
+
+def rotation_smoothness(q: torch.Tensor) -> torch.Tensor:
+    """q (T, ..., 4) unit -> () mean squared angle between consecutive frames."""
+    d = (q[1:] * q[:-1]).sum(-1)
+    return (4.0 * (1.0 - d * d)).mean()
+
+
+def rotation_acceleration(q: torch.Tensor) -> torch.Tensor:
+    """q (T, ..., 4) unit -> () mean |w_{t+1} - w_t|^2 with w_t the vector part of q_t^-1 q_{t+1}
+    (half the rotation angle times the axis), sign-corrected to w >= 0."""
+    rel = quat_mul(quat_conj(q[:-1]), q[1:])
+    rel = rel * torch.where(rel[..., 3:] < 0, -1.0, 1.0)
+    w = rel[..., :3]
+    return (w[1:] - w[:-1]).pow(2).sum(-1).mean()
+
+
+def coherence(q: torch.Tensor, parents: list[int]) -> torch.Tensor:
+    """q (T, J, 4) local -> () sum over non-root joints of mean_t |r_{t+1} - r_t|^2, r = q_parent^-1 q_child."""
+    if q.shape[1] < 2:
+        return q.new_zeros(())
+    p = torch.as_tensor(parents[1:], dtype=torch.long)
+    r = quat_mul(quat_conj(q[:, p]), q[:, 1:])
+    r = r * torch.where(r[..., 3:] < 0, -1.0, 1.0)
+    return (r[1:] - r[:-1]).pow(2).sum(-1).mean(0).sum()
+
+
+def translation_smoothness(x: torch.Tensor) -> torch.Tensor:
+    """x (T, 3) -> () mean |x_{t+1} - x_t|^2."""
+    return (x[1:] - x[:-1]).pow(2).sum(-1).mean()

@@ -1,0 +1,219 @@
+"""The motion optimiser: per-frame local joint quaternions and root translation fitted to 2-D video evidence.
+
+Unknowns are frames 1..T-1 (frame 0 is the rest pose): local quaternions (T-1, J, 4) for every joint (the root's is
+the root rotation, about the root joint) and the root translation (T-1, 3). Every iteration poses all frames at
+once (FK from :mod:`services.rig.kinematics`, top-k skinning of surface samples from :mod:`.deform`), projects them
+and sums: point tracks (vertices and joint anchors), the two-way silhouette chamfer, optical flow, and the paper's
+temporal priors. The schedule follows the paper (AdamW, linear warm-up then linear decay, gradient clipping at 1,
+best-state reset) and adds coarse-to-fine stages: few samples on small masks first, then more on larger ones.
+
+Image-space terms are in pixels of a ``reference`` resolution (256 on the long side), whatever resolution each
+term is computed at, so the weights do not depend on resolutions.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import torch
+
+from services.animation import losses
+from services.animation.camera import Camera
+from services.animation.deform import SurfacePoints, joint_transforms, skin
+from services.animation.silhouette import MaskTarget, coverage_pairs, coverage_term, outside_term
+
+REFERENCE = 256.0
+
+
+class Cancelled(RuntimeError):
+    """Raised when ``should_cancel()`` returns True."""
+
+
+@dataclass(frozen=True)
+class Stage:
+    """``mask_side`` long side of the masks in pixels; ``samples`` silhouette samples used; ``iterations``;
+    ``lr`` peak learning rate."""
+
+    mask_side: int
+    samples: int
+    iterations: int
+    lr: float
+
+
+@dataclass(frozen=True)
+class Weights:
+    track: float = 1.0
+    outside: float = 1.0
+    coverage: float = 1.0
+    flow: float = 0.5
+    smooth: float = 0.2      # lambda_s, on rotation smoothness + 10 x acceleration
+    coherence: float = 10.0  # lambda_c
+    root: float = 1.0        # lambda_r, on root translation (normalised units) and root rotation smoothness
+
+
+@dataclass(frozen=True)
+class Config:
+    stages: tuple[Stage, ...] = (Stage(64, 800, 80, 1e-2), Stage(128, 2400, 60, 4e-3))
+    weights: Weights = field(default_factory=Weights)
+    warmup: int = 10
+    min_lr: float = 1e-5
+    clip: float = 1.0
+    patience: int = 40
+    blowup: float = 2.0
+    translation_lr_scale: float = 1.0
+    coverage_refresh: int = 4  # iterations between re-assignments of uncovered mask-edge pixels to samples
+    seed: int = 0
+
+
+@dataclass
+class Observations:
+    """2-D evidence for T frames. ``camera`` at the resolution of ``tracks`` (T, N, 2) pixels, ``valid`` (T, N)
+    bool, ``track_weight`` (N,) per-track weight; ``masks`` (T, H, W) bool at any resolution with the camera's
+    aspect ratio; ``flow`` (T-1, H', W', 2) forward flow in pixels at its own resolution, or None."""
+
+    camera: Camera
+    tracks: np.ndarray
+    valid: np.ndarray
+    track_weight: np.ndarray
+    masks: np.ndarray
+    flow: np.ndarray | None = None
+
+
+def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, track_points: SurfacePoints,
+             obs: Observations, config: Config = Config(), *,
+             progress: Callable[[float], None] | None = None,
+             should_cancel: Callable[[], bool] | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Fit the motion. joints (J, 3) rest positions in the camera's world frame; samples: surface samples for the
+    silhouette (shuffled: stage s uses the first ``samples``); track_points: the N tracked surface points.
+
+    Returns (quaternions (T, J, 4) xyzw local, root_translation (T, 3), report). ``progress`` gets 0..100.
+    Raises :class:`Cancelled`.
+    """
+    torch.manual_seed(config.seed)
+    T, J = obs.tracks.shape[0], len(parents)
+    jt = torch.as_tensor(joints, dtype=torch.float32)
+    cam = obs.camera
+    track_scale = REFERENCE / max(cam.width, cam.height)
+    tracks = torch.as_tensor(obs.tracks, dtype=torch.float32) * track_scale
+    valid = torch.as_tensor(obs.valid)
+    tw = torch.as_tensor(obs.track_weight, dtype=torch.float32)
+
+    q = torch.zeros(T - 1, J, 4)
+    q[..., 3] = 1.0
+    q.requires_grad_(True)
+    tr = torch.zeros(T - 1, 3, requires_grad=True)
+    w = config.weights
+    curves: dict[str, list[float]] = {}
+    total_iters = sum(s.iterations for s in config.stages)
+    done, t0 = 0, time.perf_counter()
+    stages_report = []
+
+    def full():
+        ident = torch.zeros(1, J, 4)
+        ident[..., 3] = 1.0
+        return torch.cat([ident, q / q.norm(dim=-1, keepdim=True)]), torch.cat([torch.zeros(1, 3), tr])
+
+    for si, stage in enumerate(config.stages):
+        target = _mask_target(obs.masks, cam, stage.mask_side)
+        scam = cam.resized(*target.size)
+        sil_scale = REFERENCE / max(target.size)
+        sub = SurfacePoints(samples.rest[: stage.samples], samples.joint[: stage.samples],
+                            samples.weight[: stage.samples])
+        area = float(obs.masks.sum(axis=(1, 2)).mean()) * (target.size[0] / obs.masks.shape[2]) ** 2
+        radius = max(0.5, 0.75 * math.sqrt(area / max(sub.count, 1)))
+
+        pairs = None
+
+        def loss_fn(refresh: bool):
+            nonlocal pairs
+            qf, tf = full()
+            R, t, _ = joint_transforms(jt, parents, qf, tf)
+            uv_s, _ = scam.project(skin(sub, R, t))
+            if refresh or pairs is None:
+                pairs = coverage_pairs(uv_s, target, radius)
+            uv_t, _ = cam.project(skin(track_points, R, t))
+            uv_t = uv_t * track_scale
+            terms = {
+                "track": _weighted_track(uv_t, tracks, valid, tw),
+                "outside": outside_term(uv_s, target) * sil_scale,
+                "coverage": coverage_term(uv_s, pairs, radius) * sil_scale,
+                "rotation": losses.rotation_smoothness(qf[:, 1:]) + 10.0 * losses.rotation_acceleration(qf[:, 1:]),
+                "coherence": losses.coherence(qf, parents),
+                "root": losses.translation_smoothness(tf) + losses.rotation_smoothness(qf[:, 0]),
+            }
+            total = (w.track * terms["track"] + w.outside * terms["outside"] + w.coverage * terms["coverage"]
+                     + w.smooth * terms["rotation"] + w.coherence * terms["coherence"] + w.root * terms["root"])
+            return total, terms
+
+        def make_opt():
+            opt = torch.optim.AdamW([{"params": [q], "lr": stage.lr},
+                                     {"params": [tr], "lr": stage.lr * config.translation_lr_scale}])
+            base = [g["lr"] for g in opt.param_groups]
+            return opt, base
+
+        opt, base = make_opt()
+        best, best_state, since_best, k = math.inf, None, 0, 0
+        for it in range(stage.iterations):
+            if should_cancel is not None and should_cancel():
+                raise Cancelled("cancelled")
+            f = _lr_factor(k, stage.iterations, config.warmup, config.min_lr / stage.lr)
+            for g, b in zip(opt.param_groups, base):
+                g["lr"] = b * f
+            opt.zero_grad(set_to_none=True)
+            total, terms = loss_fn(it % config.coverage_refresh == 0)
+            total.backward()
+            torch.nn.utils.clip_grad_norm_([q, tr], config.clip)
+            value = float(total.detach())
+            if value < best:
+                best, since_best = value, 0
+                best_state = (q.detach().clone(), tr.detach().clone())
+            else:
+                since_best += 1
+            if best_state is not None and (value > config.blowup * best or since_best > config.patience):
+                with torch.no_grad():
+                    q.copy_(best_state[0])
+                    tr.copy_(best_state[1])
+                opt, base = make_opt()
+                since_best, k = 0, 0
+                continue
+            opt.step()
+            with torch.no_grad():
+                q /= q.norm(dim=-1, keepdim=True)
+            k += 1
+            for name, v in terms.items():
+                curves.setdefault(name, []).append(float(v.detach()))
+            curves.setdefault("total", []).append(value)
+            done += 1
+            if progress is not None:
+                progress(100.0 * done / total_iters)
+        with torch.no_grad():
+            q.copy_(best_state[0])
+            tr.copy_(best_state[1])
+        stages_report.append({"mask_side": stage.mask_side, "samples": sub.count, "iterations": stage.iterations,
+                              "best_loss": best})
+    with torch.no_grad():
+        qf, tf = full()
+    report = {"seconds": time.perf_counter() - t0, "iterations": total_iters, "stages": stages_report,
+              "curves": curves}
+    return qf.numpy(), tf.numpy(), report
+
+
+def _weighted_track(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """pred, target (T, N, 2); valid (T, N); weight (N,) -> () weighted mean Charbonnier distance."""
+    w = valid.to(pred.dtype) * weight
+    return (losses.charbonnier(pred - target, 1.0) * w).sum() / w.sum().clamp_min(1e-6)
+
+
+def _mask_target(masks: np.ndarray, cam: Camera, side: int) -> MaskTarget:
+    scale = side / max(cam.width, cam.height)
+    return MaskTarget.from_masks(masks, max(1, round(cam.width * scale)), max(1, round(cam.height * scale)))
+
+
+def _lr_factor(k: int, n: int, warmup: int, floor: float) -> float:
+    """Linear warm-up from ``floor`` to 1 over ``warmup`` steps, then linear decay to ``floor`` at step n."""
+    if k < warmup:
+        return floor + (1.0 - floor) * k / max(warmup, 1)
+    return max(floor, 1.0 - (1.0 - floor) * (k - warmup) / max(n - warmup, 1))

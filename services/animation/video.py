@@ -1,0 +1,104 @@
+"""Read a video file (mp4, mov, webm, ... through PyAV) or a folder of frames, resampled to a target frame rate.
+
+Frame k of the result is the source frame whose timestamp is nearest to k / fps, for k / fps < max_seconds.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import av
+import cv2
+import numpy as np
+
+FRAME_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".webp", ".tif", ".tiff")
+
+
+class VideoError(ValueError):
+    """An unreadable, empty or out-of-limits video; the message says which."""
+
+
+@dataclass
+class Clip:
+    """frames (T, H, W, 3) uint8 RGB at ``fps``; ``source_size`` (width, height) before any downscale;
+    ``source_index`` (T,) which source frame each frame is."""
+
+    frames: np.ndarray
+    fps: float
+    source_fps: float
+    source_size: tuple[int, int]
+    source_index: np.ndarray
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.frames.shape[0])
+
+
+def read_clip(path, *, fps: float = 10.0, max_seconds: float = 5.0, max_side: int = 512,
+              frames_fps: float | None = None, max_source_side: int = 8192) -> Clip:
+    """Decode ``path`` and resample it to ``fps`` for at most ``max_seconds``.
+
+    A folder is read as its image files in name order, played at ``frames_fps`` (default: ``fps``).
+    Frames whose longer side exceeds ``max_side`` are downscaled (area filter). Raises :class:`VideoError`.
+    """
+    if not fps > 0 or not max_seconds > 0:
+        raise VideoError("fps and max_seconds must be positive")
+    path = Path(path)
+    if path.is_dir():
+        times, images, src_fps = _read_folder(path, frames_fps or fps, max_seconds)
+    elif path.is_file():
+        times, images, src_fps = _read_file(path, max_seconds)
+    else:
+        raise VideoError(f"{path} does not exist")
+    if not images:
+        raise VideoError(f"{path} has no frames")
+    h, w = images[0].shape[:2]
+    if max(h, w) > max_source_side:
+        raise VideoError(f"frames are {w}x{h}, above the {max_source_side}-pixel limit")
+    times = np.asarray(times)
+    wanted = np.arange(0.0, min(max_seconds, times[-1] + 0.5 / fps), 1.0 / fps)
+    wanted = wanted[wanted < max_seconds - 1e-9]
+    index = np.abs(times[None, :] - wanted[:, None]).argmin(axis=1)
+    scale = min(1.0, max_side / max(h, w))
+    size = (max(1, round(w * scale)), max(1, round(h * scale)))
+    frames = np.stack([images[i] if scale == 1.0 else cv2.resize(images[i], size, interpolation=cv2.INTER_AREA)
+                       for i in index])
+    return Clip(frames, float(fps), float(src_fps), (w, h), index)
+
+
+def _read_file(path: Path, max_seconds: float) -> tuple[list[float], list[np.ndarray], float]:
+    try:
+        with av.open(str(path)) as container:
+            if not container.streams.video:
+                raise VideoError(f"{path} has no video stream")
+            stream = container.streams.video[0]
+            stream.thread_type = "AUTO"
+            rate = float(stream.average_rate or stream.guessed_rate or 30)
+            times, images = [], []
+            for frame in container.decode(stream):
+                t = float(frame.time) if frame.time is not None else len(times) / rate
+                if times and t < times[-1]:  # out-of-order timestamps: fall back to frame counting
+                    t = len(times) / rate
+                if t >= max_seconds + 1.0 / rate:
+                    break
+                times.append(t)
+                images.append(frame.to_ndarray(format="rgb24"))
+    except av.error.FFmpegError as e:
+        raise VideoError(f"cannot decode {path}: {e}") from e
+    if times:
+        times = [t - times[0] for t in times]
+    return times, images, rate
+
+
+def _read_folder(path: Path, rate: float, max_seconds: float) -> tuple[list[float], list[np.ndarray], float]:
+    files = sorted(p for p in path.iterdir() if p.suffix.lower() in FRAME_SUFFIXES)
+    files = files[: int(np.ceil(max_seconds * rate)) + 1]
+    images = []
+    for f in files:
+        img = cv2.imread(str(f), cv2.IMREAD_COLOR)
+        if img is None:
+            raise VideoError(f"cannot read frame {f}")
+        if images and img.shape != images[0].shape:
+            raise VideoError(f"frame {f.name} is {img.shape[1]}x{img.shape[0]}, unlike the first frame")
+        images.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+    return [i / rate for i in range(len(images))], images, rate

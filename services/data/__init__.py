@@ -1,0 +1,1 @@
+"""Training data: procedural creatures, pose augmentation, dataset shards and the train/validation split."""

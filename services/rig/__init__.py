@@ -1,0 +1,3 @@
+from services.rig.rig import Rig, RigError
+
+__all__ = ["Rig", "RigError"]

@@ -1,0 +1,32 @@
+"""Client-supplied file names: made safe to store and to echo back in Content-Disposition (RFC 6266)."""
+from __future__ import annotations
+
+import re
+import unicodedata
+from urllib.parse import quote
+
+MAX_FILENAME_BYTES = 255
+_UNSAFE = re.compile(r'[\x00-\x1f\x7f"*:<>?|;\\/]')
+_SPACES = re.compile(r"\s+")
+
+
+def sanitize_filename(name: str, default: str = "file") -> str:
+    """The last path component of ``name`` without control or shell/HTTP-special characters, at most 255 UTF-8
+    bytes (the extension is kept when shortening), never empty, never hidden (no leading dot)."""
+    base = re.split(r"[/\\]", unicodedata.normalize("NFC", name))[-1]
+    base = _SPACES.sub(" ", _UNSAFE.sub("_", base)).strip(" .")
+    if not base:
+        return default
+    stem, dot, ext = base.rpartition(".")
+    if not dot or len(ext.encode()) > 16:
+        stem, dot, ext = base, "", ""
+    budget = MAX_FILENAME_BYTES - len((dot + ext).encode())
+    stem = stem.encode()[:budget].decode(errors="ignore").rstrip(" .") or default
+    return stem + dot + ext
+
+
+def content_disposition(filename: str) -> str:
+    """``attachment`` with an ASCII fallback name and the exact UTF-8 name as ``filename*`` (RFC 5987)."""
+    safe = sanitize_filename(filename)
+    ascii_name = safe.encode("ascii", "replace").decode().replace("?", "_")
+    return f"attachment; filename=\"{ascii_name}\"; filename*=UTF-8''{quote(safe, safe='')}"

@@ -1,0 +1,42 @@
+"""Shared fixtures: the read-only ``shared/`` folder beside the repository, and ``tests/fixtures``."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="session")
+def shared_dir() -> Path:
+    """``../shared`` (DESIGN.md, reference/, data/); tests that need it are skipped where it is absent."""
+    path = REPO.parent / "shared"
+    if not path.is_dir():
+        pytest.skip(f"{path} is not there")
+    return path
+
+
+@pytest.fixture(scope="session")
+def fixtures_dir() -> Path:
+    """``tests/fixtures``: small files committed with the tests (licences and sources in its README.md)."""
+    return REPO / "tests" / "fixtures"
+
+
+def _pack_glb(header: dict, binary: bytes = b"") -> bytes:
+    import json
+    import struct
+
+    text = json.dumps(header).encode()
+    text += b" " * (-len(text) % 4)
+    binary += b"\0" * (-len(binary) % 4)
+    chunks = struct.pack("<II", len(text), 0x4E4F534A) + text
+    if binary:
+        chunks += struct.pack("<II", len(binary), 0x004E4942) + binary
+    return b"glTF" + struct.pack("<II", 2, 12 + len(chunks)) + chunks
+
+
+@pytest.fixture(scope="session")
+def pack_glb():
+    """``pack_glb(header: dict, binary: bytes) -> bytes``: a GLB container around a glTF JSON and a BIN chunk."""
+    return _pack_glb

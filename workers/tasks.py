@@ -1,0 +1,68 @@
+"""One thin Celery task per stage: everything else lives in services.pipeline."""
+from __future__ import annotations
+
+import logging
+import os
+import random
+
+from celery.signals import worker_process_init
+
+from services.pipeline.flow import QUEUE_OF_STAGE
+from services.pipeline.runner import TransientStageError, execute_stage
+from services.settings import Settings
+from workers.celery_app import app
+
+log = logging.getLogger("puppeteer3d.worker")
+_backend = None
+
+
+@worker_process_init.connect
+def _init_child(**_):
+    """Per child: one BLAS thread (2 cores, one task per child), fresh RNG streams, models loaded once."""
+    os.environ["OMP_NUM_THREADS"] = "1"
+    import numpy as np
+    import torch
+
+    torch.set_num_threads(1)
+    seed = int.from_bytes(os.urandom(4), "little")
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def backend():
+    global _backend
+    if _backend is None:
+        from services.pipeline.backend import open_backend
+
+        _backend = open_backend(Settings())
+    return _backend
+
+
+def enqueue(job_id: str, stage: str) -> None:
+    app.send_task(f"stage.{stage}", args=[job_id], queue=QUEUE_OF_STAGE[stage])
+
+
+def _run(task, stage: str, job_id: str) -> None:
+    redelivered = bool((task.request.delivery_info or {}).get("redelivered"))
+    nxt = execute_stage(backend(), job_id, stage, redelivered=redelivered)
+    if nxt is not None:
+        enqueue(job_id, nxt)
+
+
+def _stage_task(stage: str):
+    soft, hard = getattr(Settings().time_limits, "animate" if stage == "render" else stage)
+
+    @app.task(name=f"stage.{stage}", bind=True, acks_late=True, soft_time_limit=soft, time_limit=hard,
+              autoretry_for=(TransientStageError,), retry_backoff=2, retry_backoff_max=120, retry_jitter=True,
+              max_retries=5)
+    def run(self, job_id: str) -> None:
+        _run(self, stage, job_id)
+
+    return run
+
+
+skeleton = _stage_task("skeleton")
+skin = _stage_task("skin")
+animate = _stage_task("animate")
+render = _stage_task("render")
