@@ -1,10 +1,12 @@
-"""Read a video file (mp4, mov, webm, ... through PyAV) or a folder of frames, resampled to a target frame rate.
+"""Read a video file (mp4, mov, webm, ... through PyAV) or a folder of frames, resampled to a target frame rate;
+write frames as an H.264 MP4.
 
 Frame k of the result is the source frame whose timestamp is nearest to k / fps, for k / fps < max_seconds.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+from fractions import Fraction
 from pathlib import Path
 
 import av
@@ -102,3 +104,16 @@ def _read_folder(path: Path, rate: float, max_seconds: float) -> tuple[list[floa
             raise VideoError(f"frame {f.name} is {img.shape[1]}x{img.shape[0]}, unlike the first frame")
         images.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
     return [i / rate for i in range(len(images))], images, rate
+
+
+def write_video(path, frames: np.ndarray, fps: float, *, crf: int = 18) -> None:
+    """Encode frames (T, H, W, 3) uint8 RGB as H.264 (yuv420p, so sides are cropped to even sizes)."""
+    T, H, W = frames.shape[:3]
+    H2, W2 = H - H % 2, W - W % 2
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1001))
+        stream.width, stream.height, stream.pix_fmt = W2, H2, "yuv420p"
+        stream.options = {"crf": str(crf)}
+        for f in frames:
+            container.mux(stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(f[:H2, :W2]), format="rgb24")))
+        container.mux(stream.encode(None))

@@ -281,11 +281,14 @@ def split_gltf(data: bytes) -> tuple[dict, bytes | None]:
         raise _bad("glb_corrupt", f"the glTF JSON cannot be parsed: {e}") from None
     if not isinstance(header, dict):
         raise _bad("glb_corrupt", "the glTF JSON is not an object")
-    version = str((header.get("asset") or {}).get("version", "")) if isinstance(header.get("asset"), dict) else ""
+    asset = header.get("asset")
+    version = str(asset.get("version", "")) if isinstance(asset, dict) else ""
     if not version.startswith("2"):
         raise _bad("glb_unsupported", f"glTF asset version {version or 'missing'} (only 2.x is read)")
     required = header.get("extensionsRequired", [])
-    unknown = sorted(set(required if isinstance(required, list) else []) - _KNOWN_EXTENSIONS)
+    if not isinstance(required, list) or not all(isinstance(e, str) for e in required):
+        raise _bad("glb_corrupt", "extensionsRequired is not a list of names")
+    unknown = sorted(set(required) - _KNOWN_EXTENSIONS)
     if unknown:
         raise _bad("glb_unsupported", f"the file requires glTF extensions we do not read: {unknown}")
     return header, binary

@@ -370,6 +370,33 @@ def test_broken_data(fixtures_dir, pack_glb):
     assert reader_code(pack_glb(header, patch(times, struct.pack("<f", 1e9), at=last))) == "glb_unsupported"
 
 
+def test_random_corruption_raises_only_asset_errors(fixtures_dir, pack_glb):
+    """Seeded byte flips and JSON edits of a real file: each read succeeds or raises AssetError, nothing else."""
+    data, header, binary = lever_parts(fixtures_dir)
+    rng = np.random.default_rng(0)
+    junk = [None, -1, 0, 10 ** 9, 1.5, "x", [], {}, [0, 0, 0], True, 1e30]
+    for case in range(120):
+        if case % 2:
+            broken = bytearray(data)
+            broken[rng.integers(0, len(data), 8)] = rng.integers(0, 256, 8).astype(np.uint8)
+            broken = bytes(broken)
+        else:
+            edited = json.loads(json.dumps(header))
+            obj, key = edited, None
+            for _ in range(int(rng.integers(1, 6))):
+                if not isinstance(obj, (dict, list)) or not obj:
+                    break
+                parent, key = obj, list(obj)[rng.integers(len(obj))] if isinstance(obj, dict) else int(rng.integers(len(obj)))
+                obj = parent[key]
+            if key is not None:
+                parent[key] = junk[rng.integers(len(junk))]
+            broken = pack_glb(edited, binary)
+        try:
+            read_skinned(broken)
+        except AssetError:
+            pass
+
+
 # ---------------------------------------------------------------------------------------------- all 102 models
 
 
