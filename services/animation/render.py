@@ -33,7 +33,10 @@ def render_frames(mesh: trimesh.Trimesh, posed: np.ndarray, camera: Camera) -> t
         for X in posed:
             m = mesh.copy()
             m.vertices = np.asarray(X, dtype=np.float64)
-            color, depth = preview._render(renderer, [preview.pyrender.Mesh.from_trimesh(m, smooth=True)], cam, W, H)
+            pm = preview.pyrender.Mesh.from_trimesh(m, smooth=True)
+            for primitive in pm.primitives:  # fins and leaves are often single planes: draw both sides
+                primitive.material.doubleSided = True
+            color, depth = preview._render(renderer, [pm], cam, W, H)
             frames.append(color)
             sils.append(depth > 0)
     finally:

@@ -12,7 +12,6 @@ from scipy.spatial.transform import Rotation
 
 from services.animation import raster
 from services.animation.camera import Camera
-from services.animation.deform import pose_mesh
 from services.rig.motion import Motion
 from services.rig.rig import Rig
 
@@ -90,24 +89,19 @@ def noise_background(width: int, height: int, seed: int = 0) -> np.ndarray:
     return img.clip(0, 255).astype(np.uint8)
 
 
-def render(vertices: np.ndarray, faces: np.ndarray, rig: Rig, motion: Motion, camera: Camera,
-           colors: np.ndarray, background=(255, 255, 255)) -> tuple[np.ndarray, np.ndarray]:
-    """Render the posed mesh for every frame of ``motion``.
+def render_posed(posed: np.ndarray, faces: np.ndarray, camera: Camera, colors: np.ndarray,
+                 background=(255, 255, 255)) -> tuple[np.ndarray, np.ndarray]:
+    """Draw posed vertices (T, V, 3) with faces (F, 3) and albedo colors (F, 3) uint8; background an RGB triple.
 
-    colors (F, 3) uint8; background an RGB triple or an (H, W, 3) uint8 image.
     Returns (frames (T, H, W, 3) uint8 RGB, silhouettes (T, H, W) bool).
     """
-    posed, _ = pose_mesh(vertices, rig.weights, rig.joints, rig.parents, motion.rotations, motion.root_translation)
-    bg = np.broadcast_to(np.asarray(background, dtype=np.uint8), (camera.height, camera.width, 3))
     frames, sils = [], []
     for X in posed:
         with torch.no_grad():
             uv, z = camera.project(torch.as_tensor(X))
         ids = raster.face_ids(uv.numpy(), z.numpy(), faces, camera.width, camera.height)
         cam_pts = X @ camera.rotation.T + camera.translation
-        img = raster.flat_shade(cam_pts, faces, ids, colors)
-        img[ids < 0] = bg[ids < 0]
-        frames.append(img)
+        frames.append(raster.flat_shade(cam_pts, faces, ids, colors, background))
         sils.append(ids >= 0)
     return np.stack(frames), np.stack(sils)
 

@@ -704,8 +704,9 @@ def read_mesh(source: str | os.PathLike | bytes) -> trimesh.Trimesh:
     return _merge(doc, parts, base_dir)[0]
 
 
-def read_skinned(source: str | os.PathLike | bytes, fps: float = 30.0) -> SkinnedAsset:
-    """Read a skinned glTF/GLB (path or bytes): bind-pose mesh, Rig (weights (V, J)) and clips sampled at ``fps``.
+def read_skinned(source: str | os.PathLike | bytes, fps: float = 30.0, load_clips: bool = True) -> SkinnedAsset:
+    """Read a skinned glTF/GLB (path or bytes): bind-pose mesh, Rig (weights (V, J)) and clips sampled at ``fps``
+    (none with ``load_clips=False``; the mesh and rig do not depend on the clips).
 
     See the module docstring for the frames and for the merge, weight and root policies.
     """
@@ -781,7 +782,7 @@ def read_skinned(source: str | os.PathLike | bytes, fps: float = 30.0) -> Skinne
                   {"source": "gltf"}).validate(num_vertices=len(mesh.vertices))
     except RigError as e:
         raise _bad("glb_corrupt", f"the file's skeleton does not make a valid rig: {e}") from None
-    clips = _sample_clips(doc, tree, joint_nodes, binds, fps)
+    clips = _sample_clips(doc, tree, joint_nodes, binds, fps) if load_clips else []
     return SkinnedAsset(mesh, rig, clips, np.asarray(joint_nodes, dtype=np.int64), skipped, notes)
 
 

@@ -66,8 +66,10 @@ def count_elements(data: bytes, fmt: str) -> tuple[int, int] | None:
     if fmt == "stl":
         if data[:5].lower() == b"solid" and b"facet" in data[:_HEAD]:
             n = data.count(b"facet normal")
-        else:
+        elif len(data) >= 84:
             n = struct.unpack_from("<I", data, 80)[0]
+        else:
+            return None
         return 3 * n, n
     if fmt in ("glb", "gltf"):
         header, _ = split_gltf(data)

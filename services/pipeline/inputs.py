@@ -4,8 +4,6 @@ Runs in the API (so bad input is refused before a job is accepted) and costs one
 """
 from __future__ import annotations
 
-import json
-import struct
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -84,18 +82,12 @@ def probe_mesh(path: Path, fmt: str, limits: Limits) -> ProbedInput:
         code = "too_many_faces" if exc.code == "mesh_too_large" else "mesh_invalid"
         raise InputRejected(code, str(exc)) from None
     kind, meta = "mesh", {"vertices": int(len(mesh.vertices)), "faces": int(len(mesh.faces))}
-    if fmt in ("glb", "gltf") and _has_skin(path, fmt):
-        kind = "rig"
+    if fmt in ("glb", "gltf"):
+        from services.assets.gltf_reader import split_gltf
+
+        if split_gltf(path.read_bytes())[0].get("skins"):
+            kind = "rig"
     return ProbedInput(kind, fmt, MEDIA_TYPES[fmt], meta)
-
-
-def _has_skin(path: Path, fmt: str) -> bool:
-    """Whether a glTF (already parsed by load_mesh, so well-formed) declares a skin."""
-    data = path.read_bytes()
-    if fmt == "glb":
-        (length,) = struct.unpack_from("<I", data, 12)
-        data = data[20:20 + length]
-    return bool(json.loads(data).get("skins"))
 
 
 def probe_upload(path: Path, limits: Limits) -> ProbedInput:

@@ -83,10 +83,11 @@ def _finite_geometry(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
 def _inside(V: np.ndarray, F: np.ndarray, origin: np.ndarray, pitch: float, surface: np.ndarray) -> np.ndarray:
     """(X, Y, Z) bool: |generalised winding number| > 0.5 at the cell centres of the grid of ``surface``'s shape.
 
-    The winding number is evaluated on every second cell along each axis, then again exactly at the cells whose
-    2x2x2 block or its neighbours disagree, or that touch a surface cell (``surface``: cells the surface crosses,
-    which are not evaluated). Triangles are first split to at most 4 cells per edge, which keeps libigl's
-    far-field approximation effective on coarse meshes (3-5x faster there, same result within 1e-2).
+    The winding number is evaluated on every second cell along each axis, then at every cell whose 2x2x2 block or
+    a neighbouring block disagrees (``surface``, the cells the surface crosses, are solid anyway and skipped): on
+    38 test meshes this differs from evaluating every cell in at most 10 cells of a mesh. Triangles are first split
+    to at most 4 cells per edge, which keeps libigl's far-field approximation effective on coarse meshes (2-3x
+    faster there, same winding numbers within 1e-2).
     """
     try:
         V, F = trimesh.remesh.subdivide_to_size(V, F, max_edge=4.0 * pitch, max_iter=12)
@@ -108,8 +109,7 @@ def _inside(V: np.ndarray, F: np.ndarray, origin: np.ndarray, pitch: float, surf
     inside = up(lattice)
     exact = np.zeros(shape, dtype=bool)
     exact[::2, ::2, ::2] = True
-    near = ndimage.binary_dilation(surface, structure=_CUBE)
-    todo = np.argwhere((~up(uniform) | near) & ~exact & ~surface)
+    todo = np.argwhere(~up(uniform) & ~exact & ~surface)
     inside[tuple(todo.T)] = winding(todo)
     return inside
 

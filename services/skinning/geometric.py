@@ -1,13 +1,15 @@
 """Skin weights from the mesh and skeleton alone: Pinocchio-style heat diffusion (Baran & Popovic 2007).
 
 Handles: every bone (parent p, child c) is the segment joints[p] -> joints[c] and drives column p (a joint's rotation
-moves the segment to its child); every leaf joint is a point handle driving its own column (the part beyond a leaf,
-e.g. a head bone that ends at a leaf joint, follows that joint). The root therefore gets the vertices around the bones
-to its children; a one-joint rig gives every vertex weight 1.
+moves the segment to its child). Every leaf joint is also a point handle driving its own column, listed first so
+that it wins the exact tie with the end of its bone: the part beyond a leaf (a head past a leaf head joint, a hand,
+a tail tip) follows that leaf. On the GT skeletons of 17 Quaternius assets this lowers the L1 error against their
+weights from 1.10 (that part bound to the leaf's parent) to 0.76. The root gets the vertices around the bones to
+its children; a one-joint rig gives every vertex weight 1.
 
 Visibility: a vertex sees a handle when the segment from the vertex to its closest handle point stays inside the
 solid voxels of :func:`services.skeleton.geometric.solid_voxels` (winding numbers, so holes, inner faces and
-overlapping parts do not block); only the ``candidates`` nearest handles are tested.
+overlapping parts do not block); the ``candidates`` nearest handles are tested, nearest first.
 
 ``method="heat"`` solves ``(L + M H) w = M H p`` on the welded surface, all columns with one factorisation: L is a
 cotangent Laplacian with cotangents clamped to [0, 1e3] plus a small uniform term (an M-matrix, so weights stay in
@@ -15,12 +17,12 @@ cotangent Laplacian with cotangents clamped to [0, 1e3] plus a small uniform ter
 areas, H = c / d^2 for the nearest visible handle at distance d (c = ``sharpness``; H = 0 when none is visible), p
 the one-hot column of that handle. A part with no visible vertex at all uses its nearest handles regardless of
 visibility, so every part's system is non-singular; vertices in no face bind to their nearest handle.
-``method="distance"`` blends the visible candidate handles by inverse fourth power of distance (no solve; also the
-fallback if the factorisation fails). Heat was kept as the default: on the GT skeletons of 17 Quaternius assets its
-deformation error is 26 % lower than the distance blend's. libigl's bounded biharmonic weights were not used: they
-need a tetrahedral mesh (libigl's tetgen aborts the whole process on the self-intersecting demo crocodile) and one
-QP per joint.
-Weights below ``min_weight`` are dropped and rows renormalised; non-finite vertices bind to the root.
+``method="distance"`` blends the visible candidates by inverse fourth power of distance (no solve; also the fallback
+if the factorisation fails). Heat is the default: on the same 17 assets its deformation error is 36 % lower than
+the distance blend's (0.0109 vs 0.0170), its L1 0.76 vs 1.16. libigl's bounded biharmonic weights were not used:
+they need a tetrahedral mesh (libigl's tetgen aborts the whole process on the self-intersecting demo crocodile) and
+one QP per joint. Weights below ``min_weight`` are dropped and rows renormalised; non-finite vertices bind to the
+root.
 """
 from __future__ import annotations
 
@@ -37,13 +39,13 @@ METHODS = ("heat", "distance")
 
 
 def _handles(rig: Rig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(starts (H, 3), ends (H, 3), column (H,)): bone segments for their parent, leaf joints as points."""
+    """(starts (H, 3), ends (H, 3), column (H,)): leaf joints as points first, then bone segments for their parent."""
     joints = np.asarray(rig.joints, dtype=np.float64)
     bones = rig.bones()
     leaves = np.setdiff1d(np.arange(rig.num_joints), bones[:, 0])
-    starts = np.vstack([joints[bones[:, 0]], joints[leaves]])
-    ends = np.vstack([joints[bones[:, 1]], joints[leaves]])
-    return starts, ends, np.concatenate([bones[:, 0], leaves])
+    starts = np.vstack([joints[leaves], joints[bones[:, 0]]])
+    ends = np.vstack([joints[leaves], joints[bones[:, 1]]])
+    return starts, ends, np.concatenate([leaves, bones[:, 0]])
 
 
 def _closest_on_segments(points: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
@@ -155,8 +157,9 @@ def _heat(Vw, Fw, dist, vis, column, J, sharpness) -> np.ndarray:
     heat[seen] = sharpness / np.maximum(dmin[seen], 1e-12) ** 2
     mass = np.maximum(mass, 1e-12 * max(float(mass.max()), 1e-300))
     mh = mass * heat
-    solve = splu((L + diags(mh)).tocsc(), permc_spec="MMD_AT_PLUS_A").solve  # symmetric ordering: ~4x faster solves than COLAMD
-    return solve(mh[:, None] * P)
+    # a symmetric fill-reducing ordering: about 4x faster solves than SuperLU's default COLAMD on 30k vertices
+    lu = splu((L + diags(mh)).tocsc(), permc_spec="MMD_AT_PLUS_A")
+    return lu.solve(mh[:, None] * P)
 
 
 def _distance(dist, vis, column, J) -> np.ndarray:
@@ -183,7 +186,7 @@ def geometric_weights(
 
     ``method`` is "heat" (default) or "distance"; ``resolution`` is the visibility grid's cells along the longest
     side; ``candidates`` the nearest handles tested for visibility per vertex; ``sharpness`` is c in H = c / d^2
-    (Pinocchio uses 1; 3 gave slightly lower deformation error against 17 Quaternius and 2 Puppeteer-demo rigs);
+    (Pinocchio uses 1; 3 gave lower L1 and deformation error against 17 Quaternius and 2 Puppeteer-demo rigs);
     ``seed`` drives the grid's surface sampling. See the module docstring.
     """
     if method not in METHODS:

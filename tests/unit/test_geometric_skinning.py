@@ -111,8 +111,9 @@ def test_separate_components_and_odd_vertices():
 
 
 def test_non_manifold_fan_and_point_cloud():
-    fan = trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [0.5, 1, 0], [0.5, -1, 0], [0.5, 0, 1]], [[0, 1, 2], [0, 1, 3], [0, 1, 4]],
-                          process=False)
+    # three triangles on one edge: not manifold
+    corners = [[0, 0, 0], [1, 0, 0], [0.5, 1, 0], [0.5, -1, 0], [0.5, 0, 1]]
+    fan = trimesh.Trimesh(corners, [[0, 1, 2], [0, 1, 3], [0, 1, 4]], process=False)
     rig = Rig(np.array([[0, 0, 0], [1, 0, 0]]), np.array([-1, 0]), ["a", "b"])
     assert np.allclose(geometric_weights(fan, rig).sum(axis=1), 1, atol=1e-5)
     cloud = trimesh.Trimesh(np.random.default_rng(0).uniform(size=(30, 3)), process=False)

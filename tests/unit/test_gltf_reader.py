@@ -297,6 +297,8 @@ def test_draco_file_with_three_root_joints(fixtures_dir):
     assert asset.rig.names[0] == "RobotArmature" and len(asset.mesh.vertices) == 6269
     assert asset.rig.weights[:, 0].max() == 0  # the added common ancestor carries no weight
     assert len(asset.clips) == 17
+    still = read_skinned(fixtures_dir / "quaternius" / "Mech_FinnTheFrog-transformed.glb", load_clips=False)
+    assert still.clips == [] and still.rig.names == asset.rig.names
 
 
 def test_lever_motion_round_trip(fixtures_dir):
@@ -377,19 +379,20 @@ def test_random_corruption_raises_only_asset_errors(fixtures_dir, pack_glb):
     junk = [None, -1, 0, 10 ** 9, 1.5, "x", [], {}, [0, 0, 0], True, 1e30]
     for case in range(120):
         if case % 2:
-            broken = bytearray(data)
-            broken[rng.integers(0, len(data), 8)] = rng.integers(0, 256, 8).astype(np.uint8)
-            broken = bytes(broken)
+            broken = np.frombuffer(data, np.uint8).copy()
+            broken[rng.integers(0, len(data), 8)] = rng.integers(0, 256, 8)
+            broken = broken.tobytes()
         else:
             edited = json.loads(json.dumps(header))
             obj, key = edited, None
             for _ in range(int(rng.integers(1, 6))):
                 if not isinstance(obj, (dict, list)) or not obj:
                     break
-                parent, key = obj, list(obj)[rng.integers(len(obj))] if isinstance(obj, dict) else int(rng.integers(len(obj)))
+                keys = list(obj) if isinstance(obj, dict) else list(range(len(obj)))
+                parent, key = obj, keys[int(rng.integers(len(keys)))]
                 obj = parent[key]
             if key is not None:
-                parent[key] = junk[rng.integers(len(junk))]
+                parent[key] = junk[int(rng.integers(len(junk)))]
             broken = pack_glb(edited, binary)
         try:
             read_skinned(broken)

@@ -1,0 +1,161 @@
+"""The synthetic protocol: render a known motion of a rigged mesh to a video, recover the motion from the rest mesh,
+the rig and that video with :func:`services.animation.animate.animate`, and measure the recovery.
+
+Figures: mean joint position error in percent of the rest mesh's bounding-box diagonal, mean silhouette IoU of the
+recovered against the true motion (both drawn by :mod:`.raster` at the working size), jitter (mean joint
+acceleration over the truth's) and wall time. The video starts at the rest pose, as a generated video starts from
+the rendered first frame: the clip is eased in from rest over ``ease`` frames, and played forward then backward
+when it is shorter than the frames asked for.
+"""
+from __future__ import annotations
+
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import trimesh
+
+from services.animation import raster, synthetic
+from services.animation.animate import AnimateConfig, animate
+from services.animation.camera import from_preset
+from services.animation.deform import joint_transforms, pose_mesh
+from services.animation.metrics import iou, jitter_ratio, joint_error_pct
+from services.animation.video import write_video
+from services.assets.cameras import camera_frame
+from services.assets.gltf_reader import read_skinned, skinning_to_motion
+from services.rig.motion import Motion
+from services.rig.rig import Rig
+
+
+@dataclass
+class Case:
+    """A mesh and rig in their own frame, the true motion (frame 0 at rest), the camera preset and background
+    (``white`` or ``noise``), and the renderer for the video (``pyrender`` textured, or ``raster`` checker)."""
+
+    name: str
+    mesh: trimesh.Trimesh
+    rig: Rig
+    motion: Motion
+    camera: str = "front"
+    background: str = "white"
+    renderer: str = "pyrender"
+
+
+def ease_from_rest(motion: Motion, frames: int) -> Motion:
+    """Blend from the rest pose into ``motion`` over its first ``frames`` frames (smoothstep, normalised lerp of
+    quaternions on the identity's hemisphere); frame 0 becomes the rest pose exactly."""
+    T = motion.num_frames
+    s = np.clip(np.arange(T) / max(frames, 1), 0.0, 1.0)
+    s = (s * s * (3 - 2 * s))[:, None, None]
+    q = motion.rotations * np.where(motion.rotations[..., 3:] < 0, -1.0, 1.0)
+    ident = np.zeros_like(q)
+    ident[..., 3] = 1.0
+    q = (1 - s) * ident + s * q
+    return Motion(q / np.linalg.norm(q, axis=-1, keepdims=True), motion.root_translation * s[:, :, 0],
+                  motion.fps, motion.name)
+
+
+def ping_pong(motion: Motion, frames: int) -> Motion:
+    """``motion`` played forward then backward until it has ``frames`` frames (or cut to ``frames``)."""
+    T = motion.num_frames
+    cycle = np.r_[np.arange(T), np.arange(T - 2, 0, -1)] if T > 2 else np.arange(T)
+    idx = np.resize(cycle, frames)
+    return Motion(motion.rotations[idx], motion.root_translation[idx], motion.fps, motion.name)
+
+
+def case_from_glb(path, *, camera: str = "front", background: str = "white", fps: float = 10.0, frames: int = 50,
+                  ease: int = 5, clip: int = 0) -> Case:
+    """The asset's clip number ``clip`` (sampled at ``fps``), ping-ponged to ``frames`` and eased in from rest."""
+    asset = read_skinned(path, fps=fps)
+    if not asset.clips:
+        raise ValueError(f"{path} has no animation")
+    c = asset.clips[clip]
+    motion = ease_from_rest(ping_pong(skinning_to_motion(c.skinning, asset.rig, fps, c.name), frames), ease)
+    return Case(f"{Path(path).stem}:{c.name}", asset.mesh, asset.rig, motion, camera, background)
+
+
+def tube_case(*, camera: str = "front", background: str = "white", frames: int = 30, fps: float = 10.0,
+              bones: int = 3, rings: int = 48, segments: int = 24) -> Case:
+    """The procedural tube of :func:`services.animation.synthetic.tube` with its wave motion, drawn by the raster
+    renderer (no OpenGL needed)."""
+    V, F, rig = synthetic.tube(bones, rings, segments)
+    motion = synthetic.wave_motion(rig, frames, fps)
+    return Case("tube", trimesh.Trimesh(V, F, process=False), rig, motion, camera, background, "raster")
+
+
+def render_case(case: Case, size: int = 512) -> np.ndarray:
+    """(T, size, size, 3) uint8 RGB frames of the case's true motion."""
+    shift = camera_frame(case.mesh.vertices)
+    V = shift.apply(case.mesh.vertices).astype(np.float32)
+    rig = case.rig
+    posed, _ = pose_mesh(V, rig.weights, shift.apply(rig.joints), rig.parents, case.motion.rotations,
+                         case.motion.root_translation * shift.scale)
+    cam = from_preset(case.camera, size, size)
+    faces = np.asarray(case.mesh.faces)
+    if case.renderer == "raster":
+        colors = synthetic.checker_colors(V, faces)
+        frames, sils = synthetic.render_posed(posed, faces, cam, colors)
+    else:
+        from services.animation.render import render_frames  # needs an OpenGL context (EGL)
+
+        normalised = case.mesh.copy()
+        normalised.vertices = V
+        frames, sils = render_frames(normalised, posed, cam)
+    if case.background == "noise":
+        bg = synthetic.noise_background(size, size)
+        frames = np.where(sils[..., None], frames, bg[None])
+    return frames
+
+
+def run_case(case: Case, *, size: int = 512, config: AnimateConfig = AnimateConfig(), workdir=None) -> dict:
+    """Render, write an MP4, recover and measure. Returns the figures and the animate report's summary."""
+    frames = render_case(case, size)
+    with tempfile.TemporaryDirectory(dir=workdir) as tmp:
+        video = Path(tmp) / "clip.mp4"
+        write_video(video, frames, case.motion.fps)
+        t0 = time.perf_counter()
+        motion, report = animate(case.mesh, case.rig, video, camera=case.camera, fps=case.motion.fps,
+                                 max_seconds=case.motion.num_frames / case.motion.fps, config=config)
+        seconds = time.perf_counter() - t0
+    T = min(motion.num_frames, case.motion.num_frames)
+    gt = _joints(case.rig, case.motion, T)
+    rec = _joints(case.rig, motion, T)
+    bounds = np.asarray(case.mesh.bounds)
+    diagonal = float(np.linalg.norm(bounds[1] - bounds[0]))
+    sil_gt = _silhouettes(case, case.motion, T, size)
+    sil_rec = _silhouettes(case, motion, T, size)
+    per_frame = iou(sil_rec, sil_gt)
+    return {
+        "case": case.name, "camera": case.camera, "background": case.background, "frames": T,
+        "vertices": len(case.mesh.vertices), "joints": case.rig.num_joints,
+        "joint_error_pct": joint_error_pct(rec, gt, diagonal), "iou": float(per_frame.mean()),
+        "iou_min": float(per_frame.min()), "jitter_ratio": jitter_ratio(rec, gt), "seconds": seconds,
+        "iou_video_masks": report["iou_mean"], "track_error_px": report["track_error_mean_px"],
+        "mask_method": report["evidence"]["mask_method"], "timings": report["timings"],
+    }
+
+
+def _joints(rig: Rig, motion: Motion, T: int) -> np.ndarray:
+    with torch.no_grad():
+        _, _, j = joint_transforms(torch.as_tensor(rig.joints, dtype=torch.float64), rig.parents.tolist(),
+                                   torch.as_tensor(motion.rotations[:T], dtype=torch.float64),
+                                   torch.as_tensor(motion.root_translation[:T], dtype=torch.float64))
+    return j.numpy()
+
+
+def _silhouettes(case: Case, motion: Motion, T: int, size: int) -> np.ndarray:
+    shift = camera_frame(case.mesh.vertices)
+    V = shift.apply(case.mesh.vertices).astype(np.float32)
+    posed, _ = pose_mesh(V, case.rig.weights, shift.apply(case.rig.joints), case.rig.parents,
+                         motion.rotations[:T], motion.root_translation[:T] * shift.scale)
+    cam = from_preset(case.camera, size, size)
+    faces = np.asarray(case.mesh.faces)
+    out = []
+    for X in posed:
+        with torch.no_grad():
+            uv = cam.project(torch.as_tensor(X))[0].numpy()
+        out.append(raster.silhouette(uv, faces, size, size))
+    return np.stack(out)

@@ -1,0 +1,46 @@
+"""The in-process commands a user runs without a server: rig, convert, inspect."""
+import json
+import subprocess
+import sys
+
+from services.assets.gltf_reader import read_skinned
+from services.assets.gltf_validator import validate_glb
+
+from tests.conftest import REPO
+
+
+def cli(*args, check=True):
+    return subprocess.run([sys.executable, "-m", "api.cli", *map(str, args)], cwd=REPO, capture_output=True,
+                          text=True, check=check)
+
+
+def test_rig_writes_a_valid_rigged_glb(tmp_path):
+    out = tmp_path / "fish.glb"
+    cli("rig", REPO / "examples" / "fish" / "fish.glb", "-o", out)
+    report = validate_glb(out)
+    assert report["issues"]["numErrors"] == 0 and report["issues"]["numWarnings"] == 0
+    asset = read_skinned(out, load_clips=False)
+    assert asset.rig.num_joints >= 2 and asset.rig.weights.shape[0] == len(asset.mesh.vertices)
+
+
+def test_convert_obj_and_rignet_txt_keeps_the_texture(tmp_path, fixtures_dir):
+    out = tmp_path / "fish.glb"
+    cli("convert", fixtures_dir / "fish" / "mesh.obj", out, "--rig", fixtures_dir / "fish" / "rig.txt")
+    report = validate_glb(out)
+    assert report["issues"]["numErrors"] == 0
+    assert any(r.get("image") for r in report["info"]["resources"])
+    rig = read_skinned(out, load_clips=False).rig
+    txt = tmp_path / "back.txt"
+    cli("convert", out, txt)
+    assert sum(line.startswith("joints ") for line in txt.read_text().splitlines()) == rig.num_joints
+
+
+def test_convert_refuses_a_mesh_without_rig(tmp_path):
+    r = cli("convert", REPO / "examples" / "fish" / "fish.glb", tmp_path / "x.glb", check=False)
+    assert r.returncode == 2 and "glb_no_skin" in r.stderr
+
+
+def test_inspect_reports_joints_and_clips(fixtures_dir):
+    glb = next((fixtures_dir / "quaternius").glob("*.glb"))
+    report = json.loads(cli("inspect", glb).stdout)
+    assert report["joints"] > 0 and "problems" in report
