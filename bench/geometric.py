@@ -75,7 +75,7 @@ def measure_one(name: str, subdivisions: int, repeats: int) -> dict:
     peak_skel = _peak_mb()
     rig = rig if rig_in is None else rig_in
     t_w, _ = _median_time(lambda: geometric_weights(mesh, rig), repeats)
-    return {"mesh": f"{name}" + (f" x{4 ** subdivisions} faces" if subdivisions else ""),
+    return {"mesh": name.split("/")[-1] + (f" x{4 ** subdivisions} faces" if subdivisions else ""),
             "V": len(mesh.vertices), "F": len(mesh.faces), "J": rig.num_joints, "skeleton_s": t_skel,
             "weights_s": t_w, "base_mb": base, "peak_skeleton_mb": peak_skel, "peak_weights_mb": _peak_mb(),
             "rig": "GT" if rig_in is not None else "geometric"}

@@ -32,9 +32,11 @@ __all__ = ["AnimateConfig", "Cancelled", "animate"]
 @dataclass(frozen=True)
 class AnimateConfig:
     """``work_side``: long side of the frames the evidence is computed on; ``samples``: silhouette samples;
-    ``influences``: skin weights kept per point (top-k)."""
+    ``influences``: skin weights kept per point (top-k); ``track_source_rate``: track points through every frame
+    of the video, not only those kept at ``fps``."""
 
     work_side: int = 512
+    track_source_rate: bool = True
     samples: int = 2400
     influences: int = 4
     observe: ObserveConfig = field(default_factory=ObserveConfig)
@@ -77,7 +79,8 @@ def animate(mesh, rig: Rig, video_path, *, camera: str = "auto", fps: float = 10
 
     t0 = time.perf_counter()
     tick(0.0)
-    clip = read_clip(video_path, fps=fps, max_seconds=max_seconds, max_side=config.work_side)
+    clip = read_clip(video_path, fps=fps, max_seconds=max_seconds, max_side=config.work_side,
+                     keep_source=config.track_source_rate)
     if clip.num_frames < 2:
         raise VideoError("the video must have at least two frames at the requested rate")
     frames = clip.frames
@@ -105,7 +108,8 @@ def animate(mesh, rig: Rig, video_path, *, camera: str = "auto", fps: float = 10
 
     k = min(config.influences, max_influences(weights))
     obs, track_points, evidence = observe(frames, V, faces, weights, joints, cam, config.observe, k,
-                                          tick=lambda f: tick(5.0 + 10.0 * f))
+                                          tick=lambda f: tick(5.0 + 10.0 * f), source=clip.source_frames,
+                                          source_index=clip.source_index)
     t0 = lap("evidence", t0)
 
     rng = np.random.default_rng(config.optimize.seed)

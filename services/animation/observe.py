@@ -34,9 +34,12 @@ class ObserveConfig:
 
 def observe(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, weights: np.ndarray, joints: np.ndarray,
             camera: Camera, config: ObserveConfig = ObserveConfig(), k: int = 4,
-            tick: Callable[[float], None] | None = None) -> tuple[Observations, SurfacePoints, dict]:
+            tick: Callable[[float], None] | None = None, source: np.ndarray | None = None,
+            source_index: np.ndarray | None = None) -> tuple[Observations, SurfacePoints, dict]:
     """frames (T, H, W, 3) uint8 RGB at the camera's resolution; mesh and rig in the camera's world frame;
-    ``tick(fraction done)`` is called after every frame of each per-frame step.
+    ``tick(fraction done)`` is called after every frame of each per-frame step. With ``source`` (S, H, W, 3), the
+    video at its own rate, and ``source_index`` (T,) the source frame of each frame, points are tracked through
+    every source frame (smaller steps for LK) and sampled at the frames.
 
     Returns (observations, the tracked surface points, info with the mask method and track counts).
     """
@@ -71,9 +74,21 @@ def observe(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, weights
                            torch.cat([vert_pts.weight, joint_pts.weight]))
     with torch.no_grad():
         start, _ = camera.project(points.rest)
-    trk, valid = tracks.track(frames, start.numpy(), masks, fb_threshold=config.fb_threshold * px,
+    video, video_masks = frames, list(masks)
+    if source is not None:
+        video = source
+        if method == "white":
+            video_masks = list(foreground_masks(source, seed, method="white")[0])
+        else:
+            video_masks = [None] * len(source)
+            for i, s in enumerate(source_index):
+                video_masks[s] = masks[i]
+    S = len(video)
+    trk, valid = tracks.track(video, start.numpy(), video_masks, fb_threshold=config.fb_threshold * px,
                               inset=config.inset * px,
-                              on_frame=None if tick is None else lambda t: tick(share + (1 - share) * t / (T - 1)))
+                              on_frame=None if tick is None else lambda t: tick(share + (1 - share) * t / (S - 1)))
+    if source is not None:
+        trk, valid = trk[source_index], valid[source_index]
     tw = np.concatenate([np.ones(len(chosen)), np.full(len(anchored), config.joint_track_weight)]).astype(np.float32)
     obs = Observations(camera, trk, valid, tw, masks)
     info = {"mask_method": method, "vertex_tracks": int(len(chosen)), "joint_tracks": int(len(anchored)),

@@ -4,8 +4,9 @@ the rig and that video with :func:`services.animation.animate.animate`, and meas
 Figures: mean joint position error in percent of the rest mesh's bounding-box diagonal, mean silhouette IoU of the
 recovered against the true motion (both drawn by :mod:`.raster` at the working size), jitter (mean joint
 acceleration over the truth's) and wall time. The video starts at the rest pose, as a generated video starts from
-the rendered first frame: the clip is eased in from rest over ``ease`` frames, and played forward then backward
-when it is shorter than the frames asked for.
+the rendered first frame: the clip is eased in from rest over ``ease`` seconds, and played forward then backward
+when it is shorter than the length asked for. Videos are rendered at ``video_fps`` (30, like generated videos)
+and recovered at ``fps`` (10); the truth is compared at the recovered frames' times.
 """
 from __future__ import annotations
 
@@ -32,8 +33,9 @@ from services.rig.rig import Rig
 
 @dataclass
 class Case:
-    """A mesh and rig in their own frame, the true motion (frame 0 at rest), the camera preset and background
-    (``white`` or ``noise``), and the renderer for the video (``pyrender`` textured, or ``raster`` checker)."""
+    """A mesh and rig in their own frame, the true motion at the video's rate (frame 0 at rest), the camera
+    preset and background (``white`` or ``noise``), the renderer for the video (``pyrender`` textured, or
+    ``raster`` checker) and the rate ``fps`` to recover the motion at."""
 
     name: str
     mesh: trimesh.Trimesh
@@ -42,6 +44,7 @@ class Case:
     camera: str = "front"
     background: str = "white"
     renderer: str = "pyrender"
+    fps: float = 10.0
 
 
 def ease_from_rest(motion: Motion, frames: int) -> Motion:
@@ -66,24 +69,25 @@ def ping_pong(motion: Motion, frames: int) -> Motion:
     return Motion(motion.rotations[idx], motion.root_translation[idx], motion.fps, motion.name)
 
 
-def case_from_glb(path, *, camera: str = "front", background: str = "white", fps: float = 10.0, frames: int = 50,
-                  ease: int = 5, clip: int = 0) -> Case:
-    """The asset's clip number ``clip`` (sampled at ``fps``), ping-ponged to ``frames`` and eased in from rest."""
-    asset = read_skinned(path, fps=fps)
+def case_from_glb(path, *, camera: str = "front", background: str = "white", seconds: float = 5.0,
+                  video_fps: float = 30.0, fps: float = 10.0, ease: float = 0.5, clip: int = 0) -> Case:
+    """The asset's clip number ``clip``, ping-ponged to ``seconds`` and eased in from rest."""
+    asset = read_skinned(path, fps=video_fps)
     if not asset.clips:
         raise ValueError(f"{path} has no animation")
     c = asset.clips[clip]
-    motion = ease_from_rest(ping_pong(skinning_to_motion(c.skinning, asset.rig, fps, c.name), frames), ease)
-    return Case(f"{Path(path).stem}:{c.name}", asset.mesh, asset.rig, motion, camera, background)
+    motion = skinning_to_motion(c.skinning, asset.rig, video_fps, c.name)
+    motion = ease_from_rest(ping_pong(motion, round(seconds * video_fps)), round(ease * video_fps))
+    return Case(f"{Path(path).stem}:{c.name}", asset.mesh, asset.rig, motion, camera, background, fps=fps)
 
 
-def tube_case(*, camera: str = "front", background: str = "white", frames: int = 30, fps: float = 10.0,
-              bones: int = 3, rings: int = 48, segments: int = 24) -> Case:
+def tube_case(*, camera: str = "front", background: str = "white", seconds: float = 3.0, video_fps: float = 30.0,
+              fps: float = 10.0, bones: int = 3, rings: int = 48, segments: int = 24) -> Case:
     """The procedural tube of :func:`services.animation.synthetic.tube` with its wave motion, drawn by the raster
     renderer (no OpenGL needed)."""
     V, F, rig = synthetic.tube(bones, rings, segments)
-    motion = synthetic.wave_motion(rig, frames, fps)
-    return Case("tube", trimesh.Trimesh(V, F, process=False), rig, motion, camera, background, "raster")
+    motion = synthetic.wave_motion(rig, round(seconds * video_fps), video_fps)
+    return Case("tube", trimesh.Trimesh(V, F, process=False), rig, motion, camera, background, "raster", fps)
 
 
 def render_case(case: Case, size: int = 512) -> np.ndarray:
@@ -117,15 +121,18 @@ def run_case(case: Case, *, size: int = 512, config: AnimateConfig = AnimateConf
         video = Path(tmp) / "clip.mp4"
         write_video(video, frames, case.motion.fps)
         t0 = time.perf_counter()
-        motion, report = animate(case.mesh, case.rig, video, camera=case.camera, fps=case.motion.fps,
+        motion, report = animate(case.mesh, case.rig, video, camera=case.camera, fps=case.fps,
                                  max_seconds=case.motion.num_frames / case.motion.fps, config=config)
         seconds = time.perf_counter() - t0
-    T = min(motion.num_frames, case.motion.num_frames)
-    gt = _joints(case.rig, case.motion, T)
+    at = np.round(motion.times * case.motion.fps).astype(int)
+    at = at[at < case.motion.num_frames]
+    truth = Motion(case.motion.rotations[at], case.motion.root_translation[at], case.fps)
+    T = len(at)
+    gt = _joints(case.rig, truth, T)
     rec = _joints(case.rig, motion, T)
     bounds = np.asarray(case.mesh.bounds)
     diagonal = float(np.linalg.norm(bounds[1] - bounds[0]))
-    sil_gt = _silhouettes(case, case.motion, T, size)
+    sil_gt = _silhouettes(case, truth, T, size)
     sil_rec = _silhouettes(case, motion, T, size)
     per_frame = iou(sil_rec, sil_gt)
     return {

@@ -1,9 +1,11 @@
 """2-D point tracks by pyramidal Lucas-Kanade, chained frame to frame, with a forward-backward check.
 
 A track is dropped for good at the first frame where LK fails either way, where tracking back lands more than
-``fb_threshold`` pixels from where it started, or where the point leaves the image or comes closer than ``inset``
-pixels to the edge of the foreground mask: LK windows that straddle the edge see the background too, and such
-tracks lag behind the object (on synthetic clips they drift three times as far as tracks 8 pixels inside).
+``fb_threshold`` pixels from where it started, where the matched windows differ by more than ``max_residual`` grey
+levels on average (LK can agree with itself both ways on a wrong match), or where the point leaves the image or
+comes closer than ``inset`` pixels to the edge of the foreground mask: LK windows that straddle the edge see the
+background too, and such tracks lag behind the object (on synthetic clips they drift three times as far as
+tracks 8 pixels inside).
 """
 from __future__ import annotations
 
@@ -15,22 +17,22 @@ import numpy as np
 _CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
 
 
-def track(frames: np.ndarray, start: np.ndarray, masks: np.ndarray | None = None, *, fb_threshold: float = 1.0,
-          window: int = 21, levels: int = 3, inset: float = 3.0,
+def track(frames: np.ndarray, start: np.ndarray, masks=None, *, fb_threshold: float = 1.0,
+          window: int = 21, levels: int = 3, inset: float = 3.0, max_residual: float = 12.0,
           on_frame: Callable[[int], None] | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """frames (T, H, W, 3) uint8 RGB; start (N, 2) pixel positions in frame 0; masks (T, H, W) bool or None;
-    ``on_frame(t)`` is called after frame t is tracked.
+    """frames (T, H, W, 3) uint8 RGB; start (N, 2) pixel positions in frame 0; masks: None, or T entries each an
+    (H, W) bool mask or None (no mask test on that frame); ``on_frame(t)`` is called after frame t is tracked.
 
     Returns (tracks (T, N, 2) float32, valid (T, N) bool). Invalid entries hold the last valid position.
     """
     T, H, W = frames.shape[:3]
     N = len(start)
     gray = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames]
-    depth = None if masks is None else [inner_distance(m) for m in masks]
+    depth = [None] * T if masks is None else [None if m is None else inner_distance(m) for m in masks]
     tracks = np.zeros((T, N, 2), np.float32)
     valid = np.zeros((T, N), bool)
     tracks[0] = start
-    valid[0] = _inside(start, W, H) & (value_at(depth[0], start) >= inset if depth is not None else True)
+    valid[0] = _inside(start, W, H) & (value_at(depth[0], start) >= inset if depth[0] is not None else True)
     params = dict(winSize=(window, window), maxLevel=levels, criteria=_CRITERIA)
     for t in range(T - 1):
         tracks[t + 1] = tracks[t]
@@ -38,12 +40,12 @@ def track(frames: np.ndarray, start: np.ndarray, masks: np.ndarray | None = None
         if len(idx) == 0:
             continue
         p0 = tracks[t, idx].reshape(-1, 1, 2)
-        p1, st1, _ = cv2.calcOpticalFlowPyrLK(gray[t], gray[t + 1], p0, None, **params)
+        p1, st1, res = cv2.calcOpticalFlowPyrLK(gray[t], gray[t + 1], p0, None, **params)
         pb, st2, _ = cv2.calcOpticalFlowPyrLK(gray[t + 1], gray[t], p1, None, **params)
         p1, pb = p1.reshape(-1, 2), pb.reshape(-1, 2)
         ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm(pb - p0.reshape(-1, 2), axis=1) < fb_threshold)
-        ok &= _inside(p1, W, H)
-        if depth is not None:
+        ok &= _inside(p1, W, H) & (res.ravel() <= max_residual)
+        if depth[t + 1] is not None:
             ok &= value_at(depth[t + 1], p1) >= inset
         tracks[t + 1, idx[ok]] = p1[ok]
         valid[t + 1, idx[ok]] = True

@@ -23,13 +23,15 @@ class VideoError(ValueError):
 @dataclass
 class Clip:
     """frames (T, H, W, 3) uint8 RGB at ``fps``; ``source_size`` (width, height) before any downscale;
-    ``source_index`` (T,) which source frame each frame is."""
+    ``source_index`` (T,) which source frame each frame is; ``source_frames`` (S, H, W, 3) every source frame up
+    to the last one used, when asked for (trackers do better at the source rate)."""
 
     frames: np.ndarray
     fps: float
     source_fps: float
     source_size: tuple[int, int]
     source_index: np.ndarray
+    source_frames: np.ndarray | None = None
 
     @property
     def num_frames(self) -> int:
@@ -37,38 +39,49 @@ class Clip:
 
 
 def read_clip(path, *, fps: float = 10.0, max_seconds: float = 5.0, max_side: int = 512,
-              frames_fps: float | None = None, max_source_side: int = 8192) -> Clip:
+              frames_fps: float | None = None, max_source_side: int = 8192, keep_source: bool = False) -> Clip:
     """Decode ``path`` and resample it to ``fps`` for at most ``max_seconds``.
 
     A folder is read as its image files in name order, played at ``frames_fps`` (default: ``fps``).
-    Frames whose longer side exceeds ``max_side`` are downscaled (area filter). Raises :class:`VideoError`.
+    Frames whose longer side exceeds ``max_side`` are downscaled (area filter) as they are decoded.
+    Raises :class:`VideoError`.
     """
     if not fps > 0 or not max_seconds > 0:
         raise VideoError("fps and max_seconds must be positive")
     path = Path(path)
+    source_size: list[tuple[int, int]] = []
+
+    def shrink(img: np.ndarray) -> np.ndarray:
+        h, w = img.shape[:2]
+        if not source_size:
+            if max(h, w) > max_source_side:
+                raise VideoError(f"frames are {w}x{h}, above the {max_source_side}-pixel limit")
+            source_size.append((w, h))
+        elif (w, h) != source_size[0]:
+            raise VideoError(f"a frame is {w}x{h}, unlike the first frame")
+        scale = min(1.0, max_side / max(h, w))
+        if scale == 1.0:
+            return img
+        return cv2.resize(img, (max(1, round(w * scale)), max(1, round(h * scale))), interpolation=cv2.INTER_AREA)
+
     if path.is_dir():
-        times, images, src_fps = _read_folder(path, frames_fps or fps, max_seconds)
+        times, images, src_fps = _read_folder(path, frames_fps or fps, max_seconds, shrink)
     elif path.is_file():
-        times, images, src_fps = _read_file(path, max_seconds)
+        times, images, src_fps = _read_file(path, max_seconds, shrink)
     else:
         raise VideoError(f"{path} does not exist")
     if not images:
         raise VideoError(f"{path} has no frames")
-    h, w = images[0].shape[:2]
-    if max(h, w) > max_source_side:
-        raise VideoError(f"frames are {w}x{h}, above the {max_source_side}-pixel limit")
     times = np.asarray(times)
     wanted = np.arange(0.0, min(max_seconds, times[-1] + 0.5 / fps), 1.0 / fps)
     wanted = wanted[wanted < max_seconds - 1e-9]
     index = np.abs(times[None, :] - wanted[:, None]).argmin(axis=1)
-    scale = min(1.0, max_side / max(h, w))
-    size = (max(1, round(w * scale)), max(1, round(h * scale)))
-    frames = np.stack([images[i] if scale == 1.0 else cv2.resize(images[i], size, interpolation=cv2.INTER_AREA)
-                       for i in index])
-    return Clip(frames, float(fps), float(src_fps), (w, h), index)
+    frames = np.stack([images[i] for i in index])
+    source = np.stack(images[: index[-1] + 1]) if keep_source else None
+    return Clip(frames, float(fps), float(src_fps), source_size[0], index, source)
 
 
-def _read_file(path: Path, max_seconds: float) -> tuple[list[float], list[np.ndarray], float]:
+def _read_file(path: Path, max_seconds: float, shrink) -> tuple[list[float], list[np.ndarray], float]:
     try:
         with av.open(str(path)) as container:
             if not container.streams.video:
@@ -84,7 +97,7 @@ def _read_file(path: Path, max_seconds: float) -> tuple[list[float], list[np.nda
                 if t >= max_seconds + 1.0 / rate:
                     break
                 times.append(t)
-                images.append(frame.to_ndarray(format="rgb24"))
+                images.append(shrink(frame.to_ndarray(format="rgb24")))
     except av.error.FFmpegError as e:
         raise VideoError(f"cannot decode {path}: {e}") from e
     if times:
@@ -92,7 +105,7 @@ def _read_file(path: Path, max_seconds: float) -> tuple[list[float], list[np.nda
     return times, images, rate
 
 
-def _read_folder(path: Path, rate: float, max_seconds: float) -> tuple[list[float], list[np.ndarray], float]:
+def _read_folder(path: Path, rate: float, max_seconds: float, shrink) -> tuple[list[float], list[np.ndarray], float]:
     files = sorted(p for p in path.iterdir() if p.suffix.lower() in FRAME_SUFFIXES)
     files = files[: int(np.ceil(max_seconds * rate)) + 1]
     images = []
@@ -100,9 +113,7 @@ def _read_folder(path: Path, rate: float, max_seconds: float) -> tuple[list[floa
         img = cv2.imread(str(f), cv2.IMREAD_COLOR)
         if img is None:
             raise VideoError(f"cannot read frame {f}")
-        if images and img.shape != images[0].shape:
-            raise VideoError(f"frame {f.name} is {img.shape[1]}x{img.shape[0]}, unlike the first frame")
-        images.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+        images.append(shrink(cv2.cvtColor(img, cv2.COLOR_BGR2RGB)))
     return [i / rate for i in range(len(images))], images, rate
 
 

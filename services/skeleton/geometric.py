@@ -9,8 +9,8 @@ Pipeline, in the mesh's own frame (``size`` = the longest bounding-box side):
 2. :func:`_teasar`: per solid part of at least ``min_part`` of the volume, a root at its thickest cell; branches are
    traced from the geodesic extremities (tips of limbs, tail, head, ears) back along the medial ridge until they meet
    the skeleton; a branch that does not reach ``prune`` x size + ``protrude`` x the local radius beyond its anchor
-   is a bump and is dropped. This yields a forest without loops: an arm touching the hip is not joined to it, a
-   handle is opened.
+   is a bump and is dropped. Each branch hangs from one cell, so the result is a tree per part whatever the
+   topology (a handle, an arm touching the hip).
    3-D thinning (``skimage.morphology.skeletonize``, Lee) is not used: it deletes parts whose cross-section is an
    even number of cells wide (scikit-image issue #3757; reproduced here with 4x4-cell bars and cubes).
 3. Joints: junctions, ends, the root, Ramer-Douglas-Peucker corners of every chain (tolerance ``corner`` x size) and

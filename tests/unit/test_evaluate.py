@@ -117,7 +117,7 @@ def test_cli_writes_json_table_and_rescorable_predictions(tmp_path, capsys):
     mesh.export(data / "snake.obj")
     write_rignet(rig, data / "snake_rig.txt")
     out, preds = tmp_path / "eval.json", tmp_path / "preds"
-    rc = main(["skeleton", "--data", str(data), "--model", "test_evaluate:bbox_diagonal", "--json", str(out),
+    rc = main(["skeleton", "--data", str(data), "--model", "tests.unit.test_evaluate:bbox_diagonal", "--json", str(out),
                "--save-predictions", str(preds)])
     assert rc == 0
     result = json.loads(out.read_text())
