@@ -1,5 +1,5 @@
 # Production-shaped stack: Redis (broker), PostgreSQL (job store), MinIO (S3 blob store), the API and one worker
-# per stage. `docker compose up --build`, then the API is on http://localhost:8000.
+# per stage, plus a webhook-delivery worker. `docker compose up --build`, then the API is on http://localhost:8000.
 x-app-env: &app-env
   REDIS_URL: redis://redis:6379/0
   DATABASE_URL: postgresql+psycopg://p3d:p3d@postgres:5432/puppeteer3d
@@ -63,6 +63,18 @@ services:
 
   worker-animate:
     build: {<<: *app-build, dockerfile: docker/Dockerfile.worker-animate}
+    environment: *app-env
+    depends_on: *app-depends
+
+  # webhook deliveries (signed, retried with backoff): a thread-pool worker on the 'webhooks' queue
+  worker-webhooks:
+    build: {<<: *app-build, dockerfile: docker/Dockerfile.worker-skeleton}
+    entrypoint: ["puppeteer3d", "worker", "--queue", "webhooks", "--pool", "threads", "--concurrency", "4"]
+    healthcheck:
+      test: ["CMD-SHELL", "celery -A workers.tasks inspect ping -d webhooks@$$HOSTNAME"]
+      interval: 30s
+      timeout: 15s
+      retries: 3
     environment: *app-env
     depends_on: *app-depends
 

@@ -255,6 +255,235 @@ paths:
           description: Problem details
         '307':
           description: Redirect to a presigned URL
+  /v1/webhooks:
+    get:
+      tags:
+      - webhooks
+      summary: The tenant's webhook endpoints
+      operationId: list_webhooks_v1_webhooks_get
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/WebhookList'
+        default:
+          description: Problem details
+          content:
+            application/problem+json: {}
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+    post:
+      tags:
+      - webhooks
+      summary: Register a webhook endpoint (its secret is returned once)
+      operationId: create_webhook_v1_webhooks_post
+      requestBody:
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/WebhookCreate'
+        required: true
+      responses:
+        '201':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Webhook'
+        default:
+          description: Problem details
+          content:
+            application/problem+json: {}
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+  /v1/webhooks/{webhook_id}:
+    get:
+      tags:
+      - webhooks
+      summary: One webhook endpoint
+      operationId: get_webhook_v1_webhooks__webhook_id__get
+      parameters:
+      - name: webhook_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Webhook Id
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Webhook'
+        default:
+          content:
+            application/problem+json: {}
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: Problem details
+    delete:
+      tags:
+      - webhooks
+      summary: Delete a webhook endpoint
+      operationId: delete_webhook_v1_webhooks__webhook_id__delete
+      parameters:
+      - name: webhook_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Webhook Id
+      responses:
+        '204':
+          description: Successful Response
+        default:
+          content:
+            application/problem+json: {}
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: Problem details
+  /v1/webhooks/{webhook_id}:rotate-secret:
+    post:
+      tags:
+      - webhooks
+      summary: A new secret; the old one stays valid (both signatures are sent) for a grace period
+      operationId: rotate_webhook_secret_v1_webhooks__webhook_id__rotate_secret_post
+      parameters:
+      - name: webhook_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Webhook Id
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Webhook'
+        default:
+          content:
+            application/problem+json: {}
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: Problem details
+  /v1/jobs/{job_id}/deliveries:
+    get:
+      tags:
+      - webhooks
+      - jobs
+      summary: The webhook deliveries of a job, with every attempt
+      operationId: job_deliveries_v1_jobs__job_id__deliveries_get
+      parameters:
+      - name: job_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Job Id
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/DeliveryList'
+        default:
+          content:
+            application/problem+json: {}
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: Problem details
+  /v1/jobs/{job_id}/viewer:
+    get:
+      tags:
+      - viewer
+      summary: 'A browser page showing the job''s GLB, skeleton and animation (auth: ?token= from links.viewer)'
+      operationId: job_viewer_v1_jobs__job_id__viewer_get
+      parameters:
+      - name: job_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Job Id
+      - name: token
+        in: query
+        required: false
+        schema:
+          anyOf:
+          - type: string
+            maxLength: 200
+          - type: 'null'
+          title: Token
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            text/html:
+              schema:
+                type: string
+        default:
+          content:
+            application/problem+json: {}
+            text/html:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: Problem details
+        '303':
+          description: Redirect to a tokened URL
+  /v1/jobs/{job_id}/viewer/files/{name}:
+    get:
+      tags:
+      - viewer
+      summary: 'A file the viewer page loads: an output, or `input-video` (auth: ?token=)'
+      operationId: job_viewer_file_v1_jobs__job_id__viewer_files__name__get
+      parameters:
+      - name: job_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Job Id
+      - name: name
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Name
+      - name: token
+        in: query
+        required: false
+        schema:
+          anyOf:
+          - type: string
+            maxLength: 200
+          - type: 'null'
+          title: Token
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema: {}
+            application/octet-stream: {}
+        default:
+          content:
+            application/problem+json: {}
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: Problem details
   /healthz:
     get:
       tags:
@@ -303,6 +532,102 @@ paths:
                 $ref: '#/components/schemas/Health'
 components:
   schemas:
+    Delivery:
+      properties:
+        id:
+          type: string
+          title: Id
+          description: the webhook-id header
+        endpoint_id:
+          type: string
+          title: Endpoint Id
+        event:
+          type: string
+          title: Event
+        status:
+          type: string
+          enum:
+          - pending
+          - succeeded
+          - failed
+          - refused
+          title: Status
+        attempts:
+          type: integer
+          title: Attempts
+        next_attempt_at:
+          anyOf:
+          - type: string
+            format: date-time
+          - type: 'null'
+          title: Next Attempt At
+        last_status_code:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Last Status Code
+        last_error:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Last Error
+        log:
+          items:
+            $ref: '#/components/schemas/DeliveryAttempt'
+          type: array
+          title: Log
+        created_at:
+          type: string
+          format: date-time
+          title: Created At
+      type: object
+      required:
+      - id
+      - endpoint_id
+      - event
+      - status
+      - attempts
+      - log
+      - created_at
+      title: Delivery
+    DeliveryAttempt:
+      properties:
+        attempt:
+          type: integer
+          title: Attempt
+        at:
+          type: string
+          title: At
+        status_code:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Status Code
+        error:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Error
+        duration_ms:
+          type: integer
+          title: Duration Ms
+      type: object
+      required:
+      - attempt
+      - at
+      - duration_ms
+      title: DeliveryAttempt
+    DeliveryList:
+      properties:
+        deliveries:
+          items:
+            $ref: '#/components/schemas/Delivery'
+          type: array
+          title: Deliveries
+      type: object
+      required:
+      - deliveries
+      title: DeliveryList
     Health:
       properties:
         status:
@@ -631,3 +956,94 @@ components:
       - created_at
       - expires_at
       title: Upload
+    Webhook:
+      properties:
+        id:
+          type: string
+          title: Id
+        url:
+          type: string
+          title: Url
+        events:
+          items:
+            type: string
+          type: array
+          title: Events
+        description:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Description
+        created_at:
+          type: string
+          format: date-time
+          title: Created At
+        disabled_at:
+          anyOf:
+          - type: string
+            format: date-time
+          - type: 'null'
+          title: Disabled At
+        disabled_reason:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Disabled Reason
+        previous_secret_expires_at:
+          anyOf:
+          - type: string
+            format: date-time
+          - type: 'null'
+          title: Previous Secret Expires At
+        secret:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Secret
+          description: 'whsec_...: returned only on creation and rotation'
+      type: object
+      required:
+      - id
+      - url
+      - events
+      - created_at
+      title: Webhook
+    WebhookCreate:
+      properties:
+        url:
+          type: string
+          maxLength: 2048
+          title: Url
+          description: http(s) URL that receives POSTs
+        events:
+          items:
+            type: string
+            enum:
+            - job.succeeded
+            - job.failed
+            - job.cancelled
+          type: array
+          minItems: 1
+          title: Events
+        description:
+          anyOf:
+          - type: string
+            maxLength: 500
+          - type: 'null'
+          title: Description
+      additionalProperties: false
+      type: object
+      required:
+      - url
+      title: WebhookCreate
+    WebhookList:
+      properties:
+        webhooks:
+          items:
+            $ref: '#/components/schemas/Webhook'
+          type: array
+          title: Webhooks
+      type: object
+      required:
+      - webhooks
+      title: WebhookList

@@ -13,7 +13,7 @@ from api import problems
 from api.bodylimit import BodyLimitMiddleware
 from api.deps import LOCAL_TENANT
 from api.ratelimit import RateLimiter
-from api.routes import jobs, uploads
+from api.routes import jobs, uploads, viewer, webhooks
 from api.schemas import Health, Problem as ProblemSchema
 from services.settings import Settings
 
@@ -22,13 +22,21 @@ JSON_BODY_LIMIT = 1 << 20
 MULTIPART_OVERHEAD = 64 * 1024
 
 
-def create_app(settings: Settings | None = None, *, backend=None, enqueue=None, broker_ping=None) -> FastAPI:
-    """``backend``/``enqueue``/``broker_ping`` default to the configured stores and the Celery app."""
+def create_app(settings: Settings | None = None, *, backend=None, enqueue=None, broker_ping=None,
+               send_webhook=None) -> FastAPI:
+    """``backend``/``enqueue``/``broker_ping`` default to the configured stores and the Celery app;
+    ``send_webhook(delivery_id, attempt, countdown_s)`` to the Celery webhooks queue when ``enqueue`` is not
+    injected (else deliveries are only recorded)."""
     settings = settings or Settings()
     if backend is None:
         from services.pipeline.backend import open_backend
 
         backend = open_backend(settings)
+    if send_webhook is None:
+        if enqueue is None:
+            from workers.tasks import send_webhook
+        else:
+            send_webhook = lambda *a: None  # noqa: E731
     if enqueue is None or broker_ping is None:
         from workers.tasks import app as celery_app, enqueue as celery_enqueue
 
@@ -47,6 +55,7 @@ def create_app(settings: Settings | None = None, *, backend=None, enqueue=None, 
     backend.store.ensure_tenant(LOCAL_TENANT, "local (no API keys)")
     app.state.backend = backend
     app.state.enqueue = enqueue
+    app.state.send_webhook = send_webhook
     app.state.rate_limiter = RateLimiter(settings.limits.request_rate_per_s, settings.limits.request_burst,
                                          settings.redis_url)
     keys_cache = {"value": None}
@@ -70,6 +79,12 @@ def create_app(settings: Settings | None = None, *, backend=None, enqueue=None, 
                            expose_headers=["Location", "Retry-After", "ETag"])
     app.include_router(uploads.router)
     app.include_router(jobs.router)
+    app.include_router(webhooks.router)
+    app.include_router(viewer.router)
+    from fastapi.staticfiles import StaticFiles
+    from pathlib import Path
+
+    app.mount("/static", StaticFiles(directory=Path(__file__).with_name("static")), name="static")
 
     @app.get("/healthz", response_model=Health, tags=["health"], summary="The process is up")
     async def healthz():

@@ -28,19 +28,29 @@ class BodyLimitMiddleware:
         if declared is not None and declared.isdigit() and int(declared) > limit:
             return await self._reject(scope, send, limit)
         seen = 0
-        started = False
+        started = rejected = False
 
         async def limited_receive():
-            nonlocal seen
+            nonlocal seen, started, rejected
+            if rejected:
+                return {"type": "http.disconnect"}
             message = await receive()
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
                 if seen > limit:
+                    # Answer 413 here: FastAPI turns any exception raised while it reads a JSON body into a 400,
+                    # so the app's own response to the exception below is dropped by tracking_send.
+                    rejected = True
+                    if not started:
+                        started = True
+                        await self._reject(scope, send, limit)
                     raise BodyTooLarge(limit)
             return message
 
         async def tracking_send(message):
             nonlocal started
+            if rejected:
+                return
             if message["type"] == "http.response.start":
                 started = True
             await send(message)

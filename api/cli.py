@@ -9,9 +9,11 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
+WORKER_SHUTDOWN_S = 20.0
 
 
 def _serve(args) -> int:
@@ -34,11 +36,16 @@ def _serve(args) -> int:
           flush=True)
     workers = []
     if not args.no_workers:
-        from services.pipeline.flow import QUEUES
+        from services.pipeline.flow import QUEUES, WEBHOOK_QUEUE
 
-        for q in QUEUES:
-            workers.append(subprocess.Popen([sys.executable, "-m", "api.cli", "worker", "--queue", q], cwd=REPO,
-                                            env={**os.environ, "PUPPETEER3D_DATA_DIR": str(settings.data_dir)}))
+        env = {**os.environ, "PUPPETEER3D_DATA_DIR": str(settings.data_dir)}
+        commands = [["--queue", q] for q in QUEUES]
+        # webhook deliveries wait on the network: threads, no prefork children
+        commands.append(["--queue", WEBHOOK_QUEUE, "--pool", "threads", "--concurrency", "4"])
+        for extra in commands:
+            # each worker leads its own process group, so stopping it also stops its pool children
+            workers.append(subprocess.Popen([sys.executable, "-m", "api.cli", "worker", *extra], cwd=REPO, env=env,
+                                            start_new_session=True))
     from workers.tasks import enqueue
 
     stop = threading.Event()
@@ -47,14 +54,23 @@ def _serve(args) -> int:
         uvicorn.run(create_app(settings, backend=backend), host=args.host, port=args.port, log_level="warning")
     finally:
         stop.set()
-        for w in workers:
-            w.send_signal(signal.SIGTERM)
-        for w in workers:
-            try:
-                w.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                w.kill()
+        _stop_workers(workers, grace_s=WORKER_SHUTDOWN_S)
     return 0
+
+
+def _stop_workers(workers: list[subprocess.Popen], grace_s: float) -> None:
+    """Warm shutdown (SIGTERM: finish or requeue the current task) within ``grace_s``, then SIGKILL the group;
+    acks_late puts a killed task back on the queue."""
+    for w in workers:
+        if w.poll() is None:
+            os.killpg(w.pid, signal.SIGTERM)
+    deadline = time.monotonic() + grace_s
+    for w in workers:
+        try:
+            w.wait(timeout=max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            os.killpg(w.pid, signal.SIGKILL)
+            w.wait()
 
 
 def _worker(args) -> int:
@@ -160,11 +176,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-workers", action="store_true")
     s.set_defaults(fn=_serve)
     s = sub.add_parser("worker", help="run one Celery worker")
-    s.add_argument("--queue", required=True, choices=["skeleton", "skin", "animate"])
+    s.add_argument("--queue", required=True, choices=["skeleton", "skin", "animate", "webhooks"])
     s.add_argument("--concurrency", type=int, default=1)
     s.add_argument("--pool", default="prefork", choices=["prefork", "solo", "threads"])
     s.add_argument("--loglevel", default="WARNING")
     s.set_defaults(fn=_worker)
+    from api.submit import add_parser as _add_submit
+
+    _add_submit(sub)
     s = sub.add_parser("sweeper", help="re-enqueue jobs whose messages vanished and delete expired jobs")
     s.set_defaults(fn=_sweeper)
     s = sub.add_parser("rig", help="rig a mesh in-process (no server)")
@@ -208,6 +227,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(fn=_data_build)
     # `eval` has its own parser (services.eval.evaluate.main); main() hands it the rest of the command line.
     sub.add_parser("eval", help="score skeletons or skin weights with the paper's protocol (see `eval -h`)")
+    # `train` has its own parser (services.skeleton.train.main), like `eval`.
+    sub.add_parser("train", help="train a network: `train skeleton|skin --data SHARDS --out models/...` (see `train skeleton|skin -h`)")
     s = sub.add_parser("demo", help="start the service, rig the bundled example through it, print the outputs")
     s.add_argument("--out", default="out/demo")
     s.set_defaults(fn=_demo)
@@ -221,6 +242,14 @@ def main(argv: list[str] | None = None) -> int:
         from services.eval.evaluate import main as eval_main
 
         return eval_main(argv[1:])
+    if argv[:2] == ["train", "skin"]:
+        from services.skinning.train import main as train_skin_main
+
+        return train_skin_main(argv[2:])
+    if argv[:1] == ["train"]:
+        from services.skeleton.train import main as train_main
+
+        return train_main(argv[1:])
     args = build_parser().parse_args(argv)
     try:
         return args.fn(args)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -70,7 +71,8 @@ def run_demo(out_dir: Path) -> int:
     port = _free_port()
     env = {**os.environ, "PUPPETEER3D_DATA_DIR": str(out_dir / "service-data")}
     print(f"starting the service on http://127.0.0.1:{port} (data in {env['PUPPETEER3D_DATA_DIR']})", flush=True)
-    proc = subprocess.Popen([sys.executable, "-m", "api.cli", "serve", "--port", str(port)], cwd=REPO, env=env)
+    proc = subprocess.Popen([sys.executable, "-m", "api.cli", "serve", "--port", str(port)], cwd=REPO, env=env,
+                            start_new_session=True)
     try:
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60) as client:
             wait_ready(client, proc)
@@ -96,8 +98,9 @@ def run_demo(out_dir: Path) -> int:
             print(f"  {p}")
         return 0
     finally:
-        proc.terminate()
+        os.killpg(proc.pid, signal.SIGTERM)  # serve stops its workers within its own grace period
         try:
             proc.wait(timeout=60)
         except subprocess.TimeoutExpired:
-            proc.kill()
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()

@@ -63,6 +63,19 @@ _HTTP_CODES = {400: "invalid_request", 401: "unauthorized", 404: "not_found", 40
                429: "rate_limited", 503: "service_unavailable"}
 
 
+def _allowed_methods(request: Request) -> list[str]:
+    """The methods the OpenAPI document gives the requested path (Starlette's own Allow names only the first
+    route that matched). Path parameters match no ':' so that ``{job_id}`` does not swallow ``x:cancel``."""
+    import re
+
+    paths = request.app.openapi().get("paths", {})
+    for template, ops in paths.items():
+        pattern = "^" + re.sub(r"\\\{\w+\\\}", "[^/:]+", re.escape(template)) + "$"
+        if re.match(pattern, request.url.path):
+            return sorted(m.upper() for m in ops if m in ("get", "post", "put", "patch", "delete"))
+    return []
+
+
 def install(app: FastAPI, unavailable_errors: tuple[type[BaseException], ...]) -> None:
     """Register the handlers; ``unavailable_errors`` are backend outages answered with 503 + Retry-After."""
 
@@ -74,7 +87,11 @@ def install(app: FastAPI, unavailable_errors: tuple[type[BaseException], ...]) -
     async def _http(request: Request, exc: StarletteHTTPException):
         code = _HTTP_CODES.get(exc.status_code, "invalid_request" if exc.status_code < 500 else "internal_error")
         detail = exc.detail if isinstance(exc.detail, str) else None
-        return problem_response(request, Problem(code, detail, status=exc.status_code))
+        # keep the exception's headers (401 WWW-Authenticate); a 405 lists every method of the resource in Allow
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:
+            headers["Allow"] = ", ".join(_allowed_methods(request)) or headers.get("Allow", "")
+        return problem_response(request, Problem(code, detail, status=exc.status_code, headers=headers))
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError):

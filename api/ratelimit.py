@@ -29,7 +29,7 @@ class RateLimiter:
         if redis_url:
             import redis
 
-            self._script = redis.Redis.from_url(redis_url, socket_timeout=1).register_script(_LUA)
+            self._script = redis.Redis.from_url(redis_url, socket_timeout=1, socket_connect_timeout=1).register_script(_LUA)
 
     def acquire(self, tenant: str) -> float:
         """0 if the request may proceed, else the seconds to wait before the next one."""
@@ -37,8 +37,13 @@ class RateLimiter:
             return 0.0
         now = time.time()
         if self._script is not None:
-            ok, wait = self._script(keys=[f"p3d:rate:{tenant}"], args=[self.rate, self.burst, now])
-            return 0.0 if int(ok) else max(float(wait), 0.001)
+            import redis
+
+            try:
+                ok, wait = self._script(keys=[f"p3d:rate:{tenant}"], args=[self.rate, self.burst, now])
+                return 0.0 if int(ok) else max(float(wait), 0.001)
+            except (redis.RedisError, OSError):
+                pass  # Redis is down: limit in this process rather than fail every request with a 500
         with self._lock:
             tokens, ts = self._buckets.get(tenant, (float(self.burst), now))
             tokens = min(self.burst, tokens + (now - ts) * self.rate)

@@ -29,7 +29,7 @@ __all__ = [  # the fixtures, for ``from tests.storage_servers import *`` in a co
 
 POSTGRES_ADMIN_URL = os.environ.get("P3D_TEST_POSTGRES_URL", "postgresql://postgres@127.0.0.1:5432/postgres")
 S3_CREDENTIALS = ("testing", "testing")  # moto accepts any credentials
-TABLES = ("idempotency_keys", "jobs", "uploads", "api_keys", "tenants")
+TABLES = ("webhook_deliveries", "webhook_endpoints", "idempotency_keys", "jobs", "uploads", "api_keys", "tenants")
 
 
 @pytest.fixture(scope="session")

@@ -8,7 +8,7 @@ from __future__ import annotations
 from celery import Celery
 from kombu import Queue
 
-from services.pipeline.flow import QUEUES
+from services.pipeline.flow import QUEUES, WEBHOOK_QUEUE
 from services.settings import Settings
 
 
@@ -19,16 +19,17 @@ def make_celery(settings: Settings | None = None) -> Celery:
         broker, transport = settings.redis_url, {"visibility_timeout": visibility}
     else:
         folder = settings.broker_dir
-        for sub in ("queue", "processed"):
+        for sub in ("queue", "processed", "control"):
             (folder / sub).mkdir(parents=True, exist_ok=True)
         broker = "filesystem://"
         transport = {"data_folder_in": str(folder / "queue"), "data_folder_out": str(folder / "queue"),
-                     "processed_folder": str(folder / "processed"), "store_processed": False}
+                     "processed_folder": str(folder / "processed"), "control_folder": str(folder / "control"),
+                     "store_processed": False}
     app = Celery("puppeteer3d", broker=broker, include=["workers.tasks"])
     app.conf.update(
         broker_transport_options=transport,
         broker_connection_retry_on_startup=True,
-        task_queues=[Queue(q) for q in QUEUES],
+        task_queues=[Queue(q) for q in (*QUEUES, WEBHOOK_QUEUE)],
         task_default_queue="skeleton",
         task_ignore_result=True,
         task_acks_late=True,

@@ -3,16 +3,17 @@ restart, a lost ack) are enqueued again, and expired jobs and uploads are delete
 from __future__ import annotations
 
 import logging
+import os
 import threading
 from datetime import datetime, timedelta, timezone
 
 from services.pipeline import flow
 
 log = logging.getLogger("puppeteer3d.sweeper")
-INTERVAL_S = 30.0
+INTERVAL_S = float(os.environ.get("P3D_SWEEP_INTERVAL_S", 30.0))
 # A queued job untouched this long, or a running one whose worker stopped heartbeating, is enqueued again; a
 # duplicate delivery is harmless (start_stage lets only one delivery work on a stage).
-STALE_S = 120.0
+STALE_S = float(os.environ.get("P3D_STALE_S", 120.0))
 
 
 def sweep_once(backend, enqueue, now: datetime | None = None) -> dict:

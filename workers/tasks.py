@@ -7,7 +7,7 @@ import random
 
 from celery.signals import worker_process_init
 
-from services.pipeline.flow import QUEUE_OF_STAGE
+from services.pipeline.flow import QUEUE_OF_STAGE, WEBHOOK_QUEUE
 from services.pipeline.runner import TransientStageError, execute_stage
 from services.settings import Settings
 from workers.celery_app import app
@@ -48,6 +48,32 @@ def _run(task, stage: str, job_id: str) -> None:
     nxt = execute_stage(backend(), job_id, stage, redelivered=redelivered)
     if nxt is not None:
         enqueue(job_id, nxt)
+    else:
+        notify_job_end(job_id)
+
+
+def send_webhook(delivery_id: str, attempt: int, countdown_s: float = 0.0) -> None:
+    app.send_task("webhooks.deliver", args=[delivery_id, attempt], queue=WEBHOOK_QUEUE,
+                  countdown=countdown_s or None)
+
+
+def notify_job_end(job_id: str) -> None:
+    """If the job ended (in this stage, or earlier: attempts exhausted, cancelled), emit its webhook event once."""
+    try:
+        from services.webhooks.delivery import emit_job_event
+
+        emit_job_event(backend(), job_id, send_webhook)
+    except Exception:  # a webhook problem never fails a stage
+        log.exception("could not emit the webhook event of job %s", job_id)
+
+
+@app.task(name="webhooks.deliver", acks_late=True, soft_time_limit=60, time_limit=90)
+def deliver_webhook(delivery_id: str, attempt: int) -> None:
+    from services.webhooks.delivery import attempt_delivery
+
+    retry_in = attempt_delivery(backend(), delivery_id, attempt)
+    if retry_in is not None:
+        send_webhook(delivery_id, attempt + 1, retry_in)
 
 
 def _stage_task(stage: str):

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 from datetime import datetime, timedelta, timezone
 
 from fastapi import APIRouter, Depends, Query, Request
@@ -13,10 +14,12 @@ from pydantic import ValidationError
 from api.deps import backend, tenant
 from api.idempotency import idempotent
 from api.problems import Problem
+from api.routes.viewer import viewer_url
 from api.schemas import OPTIONS_MODEL, Job, JobCreate, JobList
 from services.pipeline import flow, methods
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+log = logging.getLogger("puppeteer3d.api")
 POLL_SECONDS = 2
 TERMINAL = ("succeeded", "failed", "cancelled")
 NEEDS = {"rig": {"mesh": ("mesh", "rig")}, "render": {"mesh": ("mesh", "rig")},
@@ -41,12 +44,14 @@ def job_body(request: Request, be, job, queue_position: int | None) -> dict:
                options=job.options or {}, outputs=outputs,
                error={"code": job.error_code, "message": job.error_message or ""} if job.error_code else None,
                created_at=job.created_at, started_at=job.started_at, finished_at=job.finished_at,
-               expires_at=job.expires_at, links={"self": str(request.url_for("get_job", job_id=job.id))})
+               expires_at=job.expires_at, links={"self": str(request.url_for("get_job", job_id=job.id)),
+                                                 "viewer": viewer_url(request, be, job)})
     return body.model_dump(mode="json")
 
 
 def _etag(body: dict) -> str:
-    stable = {k: v for k, v in body.items() if k != "outputs"}
+    stable = {k: v for k, v in body.items() if k not in ("outputs", "links")}
+    stable["links"] = {k: v for k, v in body.get("links", {}).items() if k != "viewer"}  # its token expires
     stable["outputs"] = [{k: v for k, v in o.items() if k not in ("url", "expires_at")} for o in body["outputs"]]
     return '"' + hashlib.sha256(json.dumps(stable, sort_keys=True).encode()).hexdigest()[:32] + '"'
 
@@ -120,8 +125,12 @@ async def _create_job(request: Request, spec: JobCreate, tenant_id: str, be) -> 
         return job, be.store.queue_position(job)
 
     job, position = await run_in_threadpool(accept)
-    # The row is durable before the message is sent; if the broker is down the sweeper enqueues it later.
-    await run_in_threadpool(request.app.state.enqueue, job.id, flow.first_stage(job.type))
+    # The row is durable before the message is sent; if the broker is down the sweeper enqueues it later, so a
+    # broker outage must not turn an accepted job into an error (the client would retry and create a duplicate).
+    try:
+        await run_in_threadpool(request.app.state.enqueue, job.id, flow.first_stage(job.type))
+    except Exception as exc:  # any broker failure: kombu/redis raise many types
+        log.warning("could not enqueue job %s (%s); the sweeper will", job.id, type(exc).__name__)
     body = job_body(request, be, job, position)
     return 202, body, {"Location": f"/v1/jobs/{job.id}", "Retry-After": str(POLL_SECONDS), "ETag": _etag(body)}
 
@@ -177,7 +186,18 @@ async def cancel_job(request: Request, job_id: str, tenant_id: str = Depends(ten
         return be.store.request_cancel(tenant_id, job_id)
 
     job = await run_in_threadpool(cancel)
+    if job.status in TERMINAL:  # a queued job is cancelled at once: tell its webhooks
+        await run_in_threadpool(_emit_cancelled, request, be, job.id)
     return JSONResponse(job_body(request, be, job, None), status_code=202)
+
+
+def _emit_cancelled(request: Request, be, job_id: str) -> None:
+    from services.webhooks.delivery import emit_job_event
+
+    try:
+        emit_job_event(be, job_id, request.app.state.send_webhook)
+    except Exception:  # the cancel happened; a webhook problem must not turn it into an error
+        log.exception("could not emit job.cancelled for %s", job_id)
 
 
 @router.get("/{job_id}/outputs/{name}", name="download_output", summary="Download one output",

@@ -1,9 +1,17 @@
 """Foreground masks of the animated object on any background.
 
-Two methods: the paper's white-background rule (a pixel is background when all its channels exceed 0.95), and
-GrabCut, whose colour models are seeded by a prior mask: the rendered rest-pose silhouette on the first frame, and
-the previous frame's mask carried forward by optical flow on later frames. ``auto`` takes the white rule when the
-frame border is white and GrabCut otherwise.
+Three methods, all seeded by the rendered rest-pose silhouette where they need a prior:
+
+* ``white``: the paper's rule, a pixel is background when all its channels exceed 0.95;
+* ``static``: for a fixed camera, the first frame is the background outside the (dilated) rendered silhouette:
+  there a pixel is foreground where it differs from frame 0 by more than the video's noise; inside that hole,
+  where frame 0 shows the object, GrabCut decides from colour models fitted to the pixels the difference has
+  decided, with the previous mask carried forward by optical flow as the prior;
+* ``grabcut``: GrabCut on every frame from a trimap around the previous mask carried forward by flow (frame 0:
+  around the silhouette); for moving cameras.
+
+``auto`` takes ``white`` when the frame border is white, ``static`` when the border stays still over the clip,
+and ``grabcut`` otherwise.
 """
 from __future__ import annotations
 
@@ -79,12 +87,72 @@ def _drop_specks(mask: np.ndarray, keep: float = 0.02) -> np.ndarray:
     return good[labels]
 
 
+def choose_method(frames: np.ndarray) -> str:
+    """``white``, ``static`` or ``grabcut`` for frames (T, H, W, 3), as ``auto`` picks."""
+    if border_is_white(frames[0]):
+        return "white"
+    return "static" if camera_is_static(frames) else "grabcut"
+
+
+def camera_is_static(frames: np.ndarray, width: int = 8, tolerance: float = 6.0) -> bool:
+    """True when the frame border (``width`` pixels) differs from the first frame's by at most ``tolerance`` grey
+    levels (median over the border) in every frame."""
+    g = frames.astype(np.int16).mean(axis=-1)
+    border = np.ones(g.shape[1:], bool)
+    border[width:-width, width:-width] = False
+    return bool(max(np.median(np.abs(g[t][border] - g[0][border])) for t in range(len(g))) <= tolerance)
+
+
+def static_masks(frames: np.ndarray, seed: np.ndarray, backward_flow: np.ndarray | None = None, *,
+                 margin: float = 0.02, iterations: int = 1) -> np.ndarray:
+    """Background subtraction against the first frame, with GrabCut where the background is unknown.
+
+    frames (T, H, W, 3) uint8 RGB; seed (H, W) bool rendered silhouette for frame 0; backward_flow (T-1, H, W, 2)
+    or None. The seed dilated by ``margin`` (fraction of the image diagonal) is where frame 0 does not show the
+    background. Elsewhere a pixel is foreground when it differs from frame 0 by more than the video's noise;
+    inside that hole GrabCut decides, on a crop around it, from a trimap: sure background and foreground where
+    the difference decides outside the hole, and inside it the previous mask carried forward by flow as the
+    probable side. Returns (T, H, W) bool.
+    """
+    T, H, W = frames.shape[:3]
+    r = max(1, int(round(margin * np.hypot(H, W))))
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    hole = cv2.dilate(seed.astype(np.uint8), disc) > 0
+    ref = frames[0].astype(np.int16)
+    diff = np.stack([cv2.GaussianBlur(np.abs(f.astype(np.int16) - ref).max(axis=-1).astype(np.float32), (3, 3), 0)
+                     for f in frames])
+    noise = float(np.median(diff[1:, ~hole])) if T > 1 else 0.0
+    thr = max(18.0, 4.0 * noise + 8.0)
+    ys, xs = np.nonzero(cv2.dilate(hole.astype(np.uint8), disc))
+    y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1  # crop: the hole and a ring of known pixels
+    out = np.zeros((T, H, W), bool)
+    k = np.ones((3, 3), np.uint8)
+    for t in range(T):
+        prior = seed if t == 0 else (warp(out[t - 1].astype(np.uint8), backward_flow[t - 1], nearest=True) > 0
+                                     if backward_flow is not None else out[t - 1])
+        moved = diff[t] > thr
+        gc = np.where(moved, cv2.GC_FGD, cv2.GC_BGD).astype(np.uint8)
+        gc[hole] = np.where(prior[hole], cv2.GC_PR_FGD, cv2.GC_PR_BGD)
+        crop = gc[y0:y1, x0:x1]
+        if (crop == cv2.GC_BGD).any() and ((crop == cv2.GC_FGD) | (crop == cv2.GC_PR_FGD)).any():
+            bgd, fgd = np.zeros((1, 65)), np.zeros((1, 65))
+            cv2.grabCut(cv2.cvtColor(np.ascontiguousarray(frames[t, y0:y1, x0:x1]), cv2.COLOR_RGB2BGR), crop, None,
+                        bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
+            gc[y0:y1, x0:x1] = crop
+        fg = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
+        fg = cv2.morphologyEx(cv2.morphologyEx(fg.astype(np.uint8), cv2.MORPH_OPEN, k), cv2.MORPH_CLOSE, k) > 0
+        out[t] = _drop_specks(fg)
+    return out
+
+
 def foreground_masks(frames: np.ndarray, seed: np.ndarray, *, method: str = "auto",
                      backward_flow: np.ndarray | None = None,
                      on_frame: Callable[[int], None] | None = None) -> tuple[np.ndarray, str]:
-    """(T, H, W) bool masks and the method used (``white`` or ``grabcut``); see the module docstring."""
+    """(T, H, W) bool masks and the method used (``white``, ``static`` or ``grabcut``); see the module docstring."""
     if method == "auto":
-        method = "white" if border_is_white(frames[0]) else "grabcut"
+        method = choose_method(frames)
+    if method == "static":
+        return static_masks(frames, seed, backward_flow), method
     if method == "white":
         return np.stack([_drop_specks(m) for m in white_background(frames)]), method
     if method == "grabcut":

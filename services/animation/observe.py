@@ -17,7 +17,7 @@ from services.animation import flow as flow_mod
 from services.animation import raster, tracks, visibility
 from services.animation.camera import Camera
 from services.animation.deform import SurfacePoints
-from services.animation.masks import border_is_white, foreground_masks
+from services.animation.masks import choose_method, foreground_masks
 from services.animation.optimize import Observations
 
 
@@ -50,10 +50,8 @@ def observe(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, weights
     uv, depth = uv.numpy(), depth.numpy()
     seed = raster.silhouette(uv, faces, W, H)
 
-    method = config.mask_method
-    if method == "auto":
-        method = "white" if border_is_white(frames[0]) else "grabcut"
-    back = flow_mod.dense_flow(frames, backward=True) if method == "grabcut" else None
+    method = choose_method(frames) if config.mask_method == "auto" else config.mask_method
+    back = flow_mod.dense_flow(frames, backward=True) if method != "white" else None
     share = 0.6 if method == "grabcut" else 0.0  # of the per-frame work
     masks, method = foreground_masks(frames, seed, method=method, backward_flow=back,
                                      on_frame=None if tick is None else lambda t: tick(share * (t + 1) / T))

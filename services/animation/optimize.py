@@ -23,7 +23,7 @@ import torch
 from services.animation import losses
 from services.animation.camera import Camera
 from services.animation.deform import SurfacePoints, joint_transforms, skin
-from services.animation.silhouette import MaskTarget, coverage_pairs, coverage_term, outside_term
+from services.animation.silhouette import MaskTarget, coverage_pairs, coverage_term, outside_term, sample_density
 
 REFERENCE = 256.0
 
@@ -56,7 +56,7 @@ class Weights:
 
 @dataclass(frozen=True)
 class Config:
-    stages: tuple[Stage, ...] = (Stage(64, 800, 80, 1e-2), Stage(128, 2400, 60, 4e-3))
+    stages: tuple[Stage, ...] = (Stage(64, 1200, 80, 3e-2), Stage(128, 2400, 60, 1e-2))
     weights: Weights = field(default_factory=Weights)
     warmup: int = 10
     min_lr: float = 1e-5
@@ -122,8 +122,10 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
         sil_scale = REFERENCE / max(target.size)
         sub = SurfacePoints(samples.rest[: stage.samples], samples.joint[: stage.samples],
                             samples.weight[: stage.samples])
-        area = float(obs.masks.sum(axis=(1, 2)).mean()) * (target.size[0] / obs.masks.shape[2]) ** 2
-        radius = max(0.5, 0.75 * math.sqrt(area / max(sub.count, 1)))
+        with torch.no_grad():  # frame 0 is the rest pose: its projection measures the samples' density
+            R0, tr0, _ = joint_transforms(jt, parents, full()[0][:1], torch.zeros(1, 3))
+            density = sample_density(scam.project(skin(sub, R0, tr0))[0][0], target)
+        radius = max(0.5, 0.75 / math.sqrt(density))
 
         pairs = None
 
@@ -138,7 +140,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
             uv_t = uv_t * track_scale
             terms = {
                 "track": _weighted_track(uv_t, tracks, valid, tw),
-                "outside": outside_term(uv_s, target) * sil_scale,
+                "outside": outside_term(uv_s, target, density) * sil_scale,
                 "coverage": coverage_term(uv_s, pairs, radius) * sil_scale,
                 "rotation": losses.rotation_smoothness(qf[:, 1:]) + 10.0 * losses.rotation_acceleration(qf[:, 1:]),
                 "coherence": losses.coherence(qf, parents),

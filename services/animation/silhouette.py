@@ -1,14 +1,16 @@
 """A differentiable silhouette term on the CPU: two-way chamfer between projected surface samples and a mask.
 
-* outside: every projected sample should fall inside the mask; its cost is the mask's signed distance at the
-  sample where positive (bilinear, so the gradient points to the nearest foreground pixel).
+* outside: every projected sample should fall inside the mask; the cost is the area the samples cover outside it
+  (each sample standing for its share of the projected surface, ramping in over half a pixel of the mask's
+  signed distance) plus a little of their distance outside, which pulls far-off parts in.
 * coverage: every foreground pixel along the mask's edge should have a projected sample near it; an uncovered
-  pixel pulls its nearest sample (found on an occupancy image with OpenCV's labelled distance transform,
-  O(pixels)) with a cost equal to their distance beyond ``radius`` pixels, the expected gap between neighbouring
-  samples. Only the edge band counts: inside the mask, gaps between samples are noise, not evidence (counting
+  pixel pulls its nearest sample (k-d tree) with a cost equal to their distance beyond ``radius`` pixels, the
+  expected gap between neighbouring samples. Only the edge band counts: inside the mask, gaps between samples are noise, not evidence (counting
   all foreground pixels made the recovered joints twice as far off on synthetic clips).
 
-Both are in pixels of the working resolution, averaged over samples and foreground pixels respectively. The
+Both are per unit of mask perimeter, in pixels of the working resolution: an offset of d pixels along the
+whole edge costs about d either way (a plain mean distance over the samples made the outside term several times
+weaker, and the fit grew past the mask). The
 distances and foreground points come from the full-resolution masks, so a coarse working resolution does not
 quantise the boundary to its pixels.
 """
@@ -20,6 +22,7 @@ import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
+from scipy.spatial import cKDTree
 
 
 @dataclass
@@ -28,11 +31,12 @@ class MaskTarget:
     full-resolution masks: ``sdf`` (T, 1, H, W) float32 signed distance to the mask boundary in working pixels
     (positive outside), and ``fg`` list of T (M_t, 2) float32 centres of the full-resolution foreground pixels
     along the mask's edge, in working pixel coordinates (at most ``max_points`` per frame, a seeded subset);
-    ``fg_pixels`` per frame the (x, y) int64 working pixels holding those points."""
+    ``area`` (T,) and ``edge_length`` (T,) the masks' areas and perimeters in working pixels."""
 
     sdf: torch.Tensor
     fg: list[torch.Tensor]
-    fg_pixels: list[tuple[np.ndarray, np.ndarray]]
+    area: torch.Tensor
+    edge_length: torch.Tensor
     width: int
     height: int
 
@@ -48,7 +52,7 @@ class MaskTarget:
         rng = np.random.default_rng(seed)
         H0, W0 = masks.shape[1:]
         sx, sy = width / W0, height / H0
-        sdfs, fgs, pix = [], [], []
+        sdfs, fgs, area, edge = [], [], [], []
         for m in masks:
             u8 = m.astype(np.uint8)
             outside = cv2.distanceTransform(1 - u8, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
@@ -56,25 +60,47 @@ class MaskTarget:
             sdf = np.where(m, 0.5 - inside, outside - 0.5)  # the boundary runs half a pixel from the centres
             sdfs.append(cv2.resize(sdf, (width, height), interpolation=cv2.INTER_AREA) * (0.5 * (sx + sy)))
             y, x = np.nonzero(m & (inside < band / (0.5 * (sx + sy))))
+            area.append(float(m.sum()) * sx * sy)
+            edge.append(max(len(x) * sx * sy / band, 1.0))
             if len(x) > max_points:
                 keep = rng.choice(len(x), max_points, replace=False)
                 x, y = x[keep], y[keep]
             pts = np.stack([(x + 0.5) * sx - 0.5, (y + 0.5) * sy - 0.5], 1)
             fgs.append(torch.as_tensor(pts, dtype=torch.float32))
-            pix.append((np.clip(np.round(pts[:, 0]), 0, width - 1).astype(np.int64),
-                        np.clip(np.round(pts[:, 1]), 0, height - 1).astype(np.int64)))
-        return cls(torch.as_tensor(np.stack(sdfs)).unsqueeze(1), fgs, pix, int(width), int(height))
+        return cls(torch.as_tensor(np.stack(sdfs)).unsqueeze(1), fgs, torch.tensor(area),
+                   torch.tensor(edge), int(width), int(height))
 
 
-def outside_term(uv: torch.Tensor, target: MaskTarget) -> torch.Tensor:
-    """uv (T, N, 2) pixels at the target's resolution -> () mean distance of samples outside the mask."""
-    W, H = target.size
+def signed_distance(uv: torch.Tensor, sdf: torch.Tensor) -> torch.Tensor:
+    """uv (T, N, 2) pixels, sdf (T, 1, H, W) -> (T, N) the signed distance at the points (bilinear; beyond the
+    image border the distance to the image is added, to keep a gradient)."""
+    H, W = sdf.shape[-2:]
     grid = torch.stack([uv[..., 0] * (2.0 / (W - 1)) - 1.0, uv[..., 1] * (2.0 / (H - 1)) - 1.0], dim=-1)
-    d = F.grid_sample(target.sdf, grid.unsqueeze(1), mode="bilinear", padding_mode="border", align_corners=True)
-    # Beyond the image border the sampled distance is flat; add the distance to the image to keep a gradient.
+    d = F.grid_sample(sdf, grid.unsqueeze(1), mode="bilinear", padding_mode="border", align_corners=True)
     off = (uv[..., 0].clamp_max(0).neg() + (uv[..., 0] - (W - 1)).clamp_min(0)
            + uv[..., 1].clamp_max(0).neg() + (uv[..., 1] - (H - 1)).clamp_min(0))
-    return (d[:, 0, 0].clamp_min(0) + off).mean()
+    return d[:, 0, 0] + off
+
+
+def sample_density(uv: torch.Tensor, target: MaskTarget, frame: int = 0) -> float:
+    """Projected samples per square working pixel, from the samples uv (N, 2) inside the mask of ``frame``."""
+    inside = (signed_distance(uv[None], target.sdf[frame:frame + 1]) < 0).sum()
+    return max(float(inside), 1.0) / max(float(target.area[frame]), 1.0)
+
+
+def outside_term(uv: torch.Tensor, target: MaskTarget, density: float, tau: float = 0.5,
+                 far: float = 0.1) -> torch.Tensor:
+    """uv (T, N, 2) pixels at the target's resolution -> () mean over frames of the area the samples cover
+    outside the mask per unit of mask perimeter, in pixels, like the coverage term.
+
+    Each sample stands for 1 / ``density`` square pixels and counts fully once ``tau`` pixels outside (a linear
+    ramp before, for the gradient), plus ``far`` times its distance outside so that far-off parts are pulled in.
+    Measured per perimeter, an outward offset of d pixels along the whole edge costs about d: the same as the
+    inward offset the coverage term measures.
+    """
+    d = signed_distance(uv, target.sdf).clamp_min(0)
+    per_sample = (d / tau).clamp_max(1.0) + far * d
+    return (per_sample.sum(dim=1) / (density * target.edge_length)).mean()
 
 
 @dataclass
@@ -89,28 +115,19 @@ class CoveragePairs:
 
 
 def coverage_pairs(uv: torch.Tensor, target: MaskTarget, radius: float) -> CoveragePairs:
-    """Assign, without gradients, each edge pixel farther than about ``radius`` from every projected sample
-    uv (T, N, 2) to its nearest sample. The assignment changes slowly, so callers may reuse it for a few steps."""
-    W, H = target.size
-    flat = uv.detach().round().long().numpy()
+    """Assign, without gradients, each edge pixel farther than ``radius`` from every projected sample
+    uv (T, N, 2) to its nearest sample (k-d tree per frame). The assignment changes slowly, so callers may reuse
+    it for a few steps."""
+    pts = uv.detach().numpy()
     frames, pixels, nearest = [], [], []
-    for t, (fg, (fx, fy)) in enumerate(zip(target.fg, target.fg_pixels)):
-        x, y = flat[t, :, 0], flat[t, :, 1]
-        inside = np.nonzero((x >= 0) & (x < W) & (y >= 0) & (y < H))[0]
-        if len(fg) == 0 or len(inside) == 0:
+    for t, fg in enumerate(target.fg):
+        if len(fg) == 0:
             continue
-        occ = np.full((H, W), -1, dtype=np.int64)
-        occ[y[inside], x[inside]] = inside
-        free = (occ < 0).astype(np.uint8)
-        dist, labels = cv2.distanceTransformWithLabels(free, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
-        far = np.nonzero(dist[fy, fx] > radius - 1.0)[0]  # the labelled transform is approximate: a pixel of slack
-        if len(far) == 0:
-            continue
-        zy, zx = np.nonzero(free == 0)
-        lab = labels[fy[far], fx[far]] - 1
+        gap, idx = cKDTree(pts[t]).query(fg.numpy())
+        far = np.nonzero(gap > radius)[0]
         frames.append(np.full(len(far), t))
         pixels.append(fg[torch.as_tensor(far)])
-        nearest.append(occ[zy[lab], zx[lab]])
+        nearest.append(idx[far])
     count = max(sum(len(fg) for fg in target.fg), 1)
     if not frames:
         return CoveragePairs(torch.zeros(0, dtype=torch.long), torch.zeros(0, 2), torch.zeros(0, dtype=torch.long), count)

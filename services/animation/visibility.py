@@ -15,7 +15,7 @@ from services.animation.camera import Camera
 
 @dataclass
 class RayHits:
-    """Per ray: ``count`` (N,) hits before the target; for the nearest hit, ``face`` (N,) (-1 if none),
+    """Per ray: ``count`` (N,) distinct points where it crosses the surface before the target; for the nearest hit, ``face`` (N,) (-1 if none),
     ``bary`` (N, 3) and ``s`` (N,) the fraction of the way from the camera to the target."""
 
     count: np.ndarray
@@ -51,11 +51,14 @@ def cast(camera: Camera, targets: np.ndarray, vertices: np.ndarray, faces: np.nd
     q = np.cross(tv, e1)
     v = np.einsum("ij,ij->i", d, q) * inv
     s = np.einsum("ij,ij->i", e2, q) * inv
-    hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (s > eps) & (s < 1 - eps)
+    e = 1e-9  # rays through a shared edge must not slip between its two faces
+    hit = ok & (u >= -e) & (v >= -e) & (u + v <= 1 + e) & (s > eps) & (s < 1 - eps)
     r, f, u, v, s = r[hit], f[hit], u[hit], v[hit], s[hit]
 
     N = len(T)
-    count = np.bincount(r, minlength=N)
+    # a ray through a shared edge or vertex hits several faces at one point: count each point once
+    key = np.unique(np.stack([r, np.round(s * 1e6).astype(np.int64)], 1), axis=0)
+    count = np.bincount(key[:, 0], minlength=N)
     face = np.full(N, -1, dtype=np.int64)
     bary = np.zeros((N, 3))
     s_best = np.full(N, np.inf)

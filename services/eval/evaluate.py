@@ -188,8 +188,19 @@ def format_table(records: list[dict], summary: dict, keys: tuple[str, ...]) -> s
 
 
 def resolve_predictor(task: str, spec: str) -> Callable:
-    """'geometric' (or 'default', until a trained model ships) -> the geometric fallback of ``task``;
+    """'geometric' -> the geometric fallback of ``task``; 'default' -> the shipped checkpoint when one is installed
+    (skeleton: the newest models/skeleton-*/model.pt, services.skeleton.predict), else the geometric fallback;
     'module.path:function' -> that callable (skeleton: mesh -> Rig; skin: (mesh, Rig) -> (V, J))."""
+    if spec == "default" and task == "skeleton":
+        from services.skeleton.predict import default_checkpoint, predict_default
+
+        if default_checkpoint() is not None:
+            return predict_default
+    if spec == "default" and task == "skin":
+        from services.skinning.predict import default_checkpoint, shipped_predictor
+
+        if default_checkpoint() is not None:  # the shipped skinning network
+            return shipped_predictor
     if spec in ("geometric", "default"):
         if task == "skeleton":
             from services.skeleton.geometric import geometric_skeleton

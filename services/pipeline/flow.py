@@ -13,6 +13,8 @@ STAGES: dict[str, tuple[str, ...]] = {
 # render needs the offscreen renderer, which only the animate image carries.
 QUEUE_OF_STAGE = {"skeleton": "skeleton", "skin": "skin", "animate": "animate", "render": "animate"}
 QUEUES = ("skeleton", "skin", "animate")
+# Webhook deliveries: short network calls, consumed by a thread-pool worker of their own (api.cli serve/worker).
+WEBHOOK_QUEUE = "webhooks"
 
 # Rough share of a job's work per stage, for overall progress and ETA.
 STAGE_WEIGHT = {"skeleton": 1.0, "skin": 1.0, "animate": 6.0, "render": 1.0}

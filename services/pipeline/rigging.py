@@ -12,7 +12,10 @@ def make_skeleton(mesh, requested: str = "auto", *, max_joints: int = 64, settin
     """mesh: trimesh.Trimesh -> Rig without weights."""
     method = methods.resolve("skeleton", requested, settings or Settings())
     if method == "model":
-        raise methods.MethodUnavailable("this build has no skeleton network wired in yet")
+        from services.skeleton.predict import predict_skeleton
+
+        checkpoint = methods.installed_checkpoint("skeleton", settings or Settings())
+        return predict_skeleton(mesh, checkpoint, max_joints=max_joints).validate()
     from services.skeleton.geometric import geometric_skeleton
 
     return geometric_skeleton(mesh, max_joints=max_joints).validate()
@@ -22,7 +25,10 @@ def make_weights(mesh, rig: Rig, requested: str = "auto", *, settings: Settings 
     """mesh with V vertices, rig with J joints -> (V, J) float32 weights, rows summing to 1."""
     method = methods.resolve("skin", requested, settings or Settings())
     if method == "model":
-        raise methods.MethodUnavailable("this build has no skinning network wired in yet")
+        from services.skinning.predict import predict_weights
+
+        checkpoint = methods.installed_checkpoint("skin", settings or Settings())
+        return predict_weights(mesh, rig, checkpoint)
     from services.skinning.geometric import geometric_weights
 
     return geometric_weights(mesh, rig)

@@ -4,6 +4,7 @@ cancelled or a terminal job does nothing; a job whose deliveries keep dying fail
 from __future__ import annotations
 
 import logging
+import os
 import shutil
 import tempfile
 import threading
@@ -85,7 +86,7 @@ class StageContext:
         return self.store.is_cancel_requested(self.job.id)
 
 
-HEARTBEAT_S = 15.0  # well under the sweeper's staleness threshold
+HEARTBEAT_S = float(os.environ.get("P3D_HEARTBEAT_S", 15.0))  # well under the sweeper's staleness threshold
 
 
 class _Heartbeat:

@@ -17,6 +17,17 @@ def _method(fn, *args, **kwargs):
         raise StageFailed("model_unavailable", str(exc)) from None
 
 
+def _encode(encode_glb, *args, **kwargs) -> bytes:
+    """encode_glb, with a texture image that cannot be decoded (truncated, corrupt, a decompression bomb) failing
+    the job with mesh_invalid rather than internal_error: it is the input's fault, and retrying cannot help."""
+    from PIL import Image
+
+    try:
+        return encode_glb(*args, **kwargs)[0]
+    except (OSError, Image.DecompressionBombError) as exc:
+        raise StageFailed("mesh_invalid", f"the mesh's texture image cannot be decoded: {exc}") from None
+
+
 def _mesh_input(ctx: StageContext):
     from services.assets.mesh_io import load_mesh
 
@@ -47,7 +58,7 @@ def skin_stage(ctx: StageContext) -> None:
     rig.weights = _method(make_weights, mesh, rig, ctx.options.get("skin", "auto"), settings=ctx.settings)
     rig.validate(num_vertices=len(mesh.vertices))
     ctx.progress(70)
-    data, _ = encode_glb(mesh, rig, influences=int(ctx.options.get("influences", 4)))
+    data = _encode(encode_glb, mesh, rig, influences=int(ctx.options.get("influences", 4)))
     # The output gate: nothing that fails the Khronos validator is ever published.
     assert_valid(validate_glb(data))
     ctx.progress(95)
@@ -79,7 +90,7 @@ def animate_stage(ctx: StageContext) -> None:
         max_seconds=float(opts.get("max_seconds", 5)), progress=lambda p: ctx.progress(p * 0.95),
         should_cancel=ctx.should_cancel, workdir=ctx.workdir)
     ctx.check_cancel()
-    data, _ = encode_glb(asset.mesh, asset.rig, motion=motion)
+    data = _encode(encode_glb, asset.mesh, asset.rig, motion=motion)
     assert_valid(validate_glb(data))
     ctx.put_output("animated.glb", "animated_mesh", GLB, data)
     ctx.put_output("preview.mp4", "preview_video", "video/mp4", preview)

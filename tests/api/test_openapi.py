@@ -15,4 +15,7 @@ def test_committed_openapi_equals_what_the_app_serves():
 def test_the_served_routes_are_the_documented_set(harness):
     served = harness.client.get("/openapi.json").json()
     assert set(served["paths"]) == {"/v1/uploads", "/v1/uploads/{upload_id}", "/v1/jobs", "/v1/jobs/{job_id}",
-                                    "/v1/jobs/{job_id}:cancel", "/v1/jobs/{job_id}/outputs/{name}", "/healthz", "/readyz"}
+                                    "/v1/jobs/{job_id}:cancel", "/v1/jobs/{job_id}/outputs/{name}", "/healthz", "/readyz",
+                                    "/v1/jobs/{job_id}/deliveries", "/v1/jobs/{job_id}/viewer",
+                                    "/v1/jobs/{job_id}/viewer/files/{name}", "/v1/webhooks",
+                                    "/v1/webhooks/{webhook_id}", "/v1/webhooks/{webhook_id}:rotate-secret"}

@@ -1,0 +1,102 @@
+"""Benchmark of video-guided animation (issue 7): prints the figures of the synthetic protocol and the demos.
+
+Synthetic protocol (services/animation/protocol.py): an asset's first clip, eased in from rest over 0.5 s and
+ping-ponged to 5 s, is rendered with pyrender at 512 px and 30 fps (white or noise background), encoded as H.264,
+and recovered at 10 fps from the rest mesh + rig + video with a preset camera. Figures: joint position error in %
+of the bbox diagonal, silhouette IoU against the truth, jitter (joint acceleration / truth's), wall time.
+Demos: fish and crocodile (real generated videos) with camera=auto: IoU against the video masks, time.
+
+    .venv/bin/python bench/animation.py                 # everything (several minutes on 2 cores)
+    .venv/bin/python bench/animation.py --only tube Tuna --skip-demos
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from services.animation.animate import animate  # noqa: E402
+from services.animation.protocol import case_from_glb, run_case, tube_case  # noqa: E402
+from services.assets.mesh_io import load_mesh  # noqa: E402
+from services.assets.rignet import read_rignet  # noqa: E402
+
+DATA = REPO.parent / "shared" / "data"
+QUATERNIUS = DATA / "rigged" / "quaternius"
+# (asset, camera, background): fish, quadrupeds, a crab, robots; side, diagonal and front views.
+CASES = [
+    ("cute_fish_pack/Tuna.glb", "right", "white"),
+    ("cute_fish_pack/Koi.glb", "front_right", "white"),
+    ("cute_fish_pack/Shark.glb", "left", "noise"),
+    ("platformer_game_pack/Crab.glb", "front_right", "noise"),
+    ("animals_pack/Fox.glb", "left", "white"),
+    ("animals_pack/Horse.glb", "front_left", "noise"),
+    ("cyberpunk_pack/Enemy_Flying.glb", "front", "white"),
+    ("platformer_game_pack/Character.glb", "front", "white"),
+]
+TIMING = ("cyberpunk_pack/Enemy_Large_Gun.glb", "front_right", "white")  # 10.5k vertices, 50 frames
+DEMOS = ("fish", "crocodile")
+
+
+def _row(r: dict) -> str:
+    return (f"{r['case'][:38]:38s} {r['camera']:11s} {r['background']:5s} V={r['vertices']:5d} J={r['joints']:2d} "
+            f"T={r['frames']:2d}  joint_err={r['joint_error_pct']:5.2f}%  IoU={r['iou']:.3f} (min {r['iou_min']:.3f})"
+            f"  jitter={r['jitter_ratio']:.2f}  {r['seconds']:5.1f}s  [{r['mask_method']}]")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--only", nargs="*", help="run only cases whose asset name contains one of these")
+    ap.add_argument("--skip-demos", action="store_true")
+    ap.add_argument("--skip-timing", action="store_true")
+    ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
+    ap.add_argument("--json", type=Path, help="write all figures here")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    keep = (lambda name: any(k in name for k in args.only)) if args.only else (lambda name: True)
+
+    results = []
+    if keep("tube"):
+        results.append(run_case(tube_case()))
+        print(_row(results[-1]), flush=True)
+    for asset, camera, background in CASES:
+        if keep(asset):
+            results.append(run_case(case_from_glb(QUATERNIUS / asset, camera=camera, background=background)))
+            print(_row(results[-1]), flush=True)
+    if results:
+        print(f"SUMMARY synthetic ({len(results)} clips): joint_err={np.mean([r['joint_error_pct'] for r in results]):.2f}%"
+              f"  IoU={np.mean([r['iou'] for r in results]):.3f}  jitter={np.mean([r['jitter_ratio'] for r in results]):.2f}"
+              f"  seconds/clip={np.mean([r['seconds'] for r in results]):.1f}")
+    timing = None
+    if not args.skip_timing and keep(TIMING[0]):
+        timing = run_case(case_from_glb(QUATERNIUS / TIMING[0], camera=TIMING[1], background=TIMING[2]))
+        print("TIMING", _row(timing), "stages:", timing["timings"], flush=True)
+    demos = []
+    if not args.skip_demos:
+        for name in DEMOS:
+            root = DATA / "demo" / name
+            mesh = load_mesh(root / "objs" / "mesh.obj")
+            rig = read_rignet(root / "objs" / "rig.txt", vertices=np.asarray(mesh.vertices), fill_unskinned=True)
+            t0 = time.perf_counter()
+            _, report = animate(mesh, rig, root / "input.mp4", camera="auto")
+            demos.append({"demo": name, "iou_video_masks": report["iou_mean"], "iou_min": min(report["iou"]),
+                          "track_error_px": report["track_error_mean_px"], "seconds": time.perf_counter() - t0,
+                          "camera": report["camera"]["preset"], "frames": report["frames"],
+                          "vertices": len(mesh.vertices), "joints": rig.num_joints, "timings": report["timings"]})
+            d = demos[-1]
+            print(f"DEMO {name:10s} V={d['vertices']} J={d['joints']} T={d['frames']} camera=auto->{d['camera']}  "
+                  f"IoU(video masks)={d['iou_video_masks']:.3f} (min {d['iou_min']:.3f})  "
+                  f"track_err={d['track_error_px']:.2f}px@512  {d['seconds']:.1f}s  {d['timings']}", flush=True)
+    if args.json:
+        args.json.write_text(json.dumps({"synthetic": results, "timing": timing, "demos": demos}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

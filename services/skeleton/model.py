@@ -1,0 +1,192 @@
+"""The skeleton generator network (nanoGPT style: config, modules, forward; decoding lives in generate.py).
+
+Shape tokens from :class:`~services.skeleton.shape_encoder.ShapeEncoder` (B, P = 1 + num_latents, De) are projected
+to the decoder width and used as a **prefix** of a decoder-only causal transformer over the skeleton tokens (method
+notes §2.3). Input embedding of every position:
+
+- prefix: ``cond_proj(shape) + seg[0] + pos[i] + indicator[prefix_indicator]``;
+- skeleton token t (t = 0 is BOS): ``tok[token] + seg[1] + pos[P + t] + slot[s] (+ indicator[ind] when ind >= 0)``,
+  slot ``s`` = token id for BOS/EOS/PAD, else ``3 + (t - 1) mod 4`` (x / y / z / parent).
+
+Blocks use PyTorch SDPA attention and a per-layer KV cache ``[(k, v)] * n_layers`` with k, v (B, H, L, Dh).
+``SkeletonModelConfig()`` is the CPU default (4 x 192, 72 joints, a 65-token prefix from a 64-latent encoder);
+``SkeletonModelConfig.opt350m()`` the official shape
+(24 layers x 1024, 16 heads, FFN 4096, ReLU, post-LN, dropout 0.1, Michelangelo shapevae-256 encoder, 101 joints).
+Official position tables carry OPT's +2 offset; ours start at 0 (drop the first two rows when mapping weights).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from services.skeleton.shape_encoder import ShapeEncoder, ShapeEncoderConfig
+from services.skeleton.tokenizer import OFFSET, PAD, TOKENS_PER_JOINT, VOCAB_SIZE
+
+KVCache = list[tuple[torch.Tensor, torch.Tensor]]
+
+
+@dataclass
+class SkeletonModelConfig:
+    # CPU default: 64 latents (65 shape tokens) keep the decoder context short on 2 cores; official 256 (257).
+    encoder: ShapeEncoderConfig = field(default_factory=lambda: ShapeEncoderConfig(num_latents=64))
+    d_model: int = 192
+    n_layers: int = 4
+    n_heads: int = 6
+    d_ff: int = 768
+    max_joints: int = 72
+    dropout: float = 0.0
+    post_ln: bool = False          # OPT-350M: post-LN (do_layer_norm_before = false)
+    activation: str = "gelu"       # OPT: relu
+    vocab_size: int = VOCAB_SIZE
+    tokens_per_group: int = TOKENS_PER_JOINT
+
+    @classmethod
+    def opt350m(cls) -> "SkeletonModelConfig":
+        return cls(encoder=ShapeEncoderConfig.official(), d_model=1024, n_layers=24, n_heads=16, d_ff=4096,
+                   max_joints=101, dropout=0.1, post_ln=True, activation="relu")
+
+    @property
+    def n_prefix(self) -> int:
+        return 1 + self.encoder.num_latents
+
+    @property
+    def max_len(self) -> int:
+        """Context: prefix + BOS + EOS + tokens_per_group x max_joints (official 257 + 2 + 404 = 663)."""
+        return self.n_prefix + 2 + self.tokens_per_group * self.max_joints
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SkeletonModelConfig":
+        d = dict(d)
+        d["encoder"] = ShapeEncoderConfig(**d["encoder"])
+        return cls(**d)
+
+
+class CausalSelfAttention(nn.Module):
+    def __init__(self, cfg: SkeletonModelConfig):
+        super().__init__()
+        self.h = cfg.n_heads
+        self.qkv = nn.Linear(cfg.d_model, 3 * cfg.d_model)
+        self.proj = nn.Linear(cfg.d_model, cfg.d_model)
+
+    def forward(self, x: torch.Tensor, past: tuple[torch.Tensor, torch.Tensor] | None = None):
+        """x (B, L, D), past (k, v) each (B, H, Lp, Dh) or None -> (y (B, L, D), (k, v) with Lp + L keys)."""
+        B, L, D = x.shape
+        q, k, v = self.qkv(x).view(B, L, 3, self.h, D // self.h).permute(2, 0, 3, 1, 4)
+        if past is not None:
+            k = torch.cat([past[0], k], dim=2)
+            v = torch.cat([past[1], v], dim=2)
+        if past is None:
+            y = F.scaled_dot_product_attention(q, k, v, is_causal=True)
+        elif L == 1:
+            y = F.scaled_dot_product_attention(q, k, v)
+        else:  # a chunk after a cached past: query i sees keys up to Lp + i
+            Lk = k.shape[2]
+            mask = torch.ones(L, Lk, dtype=torch.bool, device=x.device).tril(Lk - L)
+            y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        return self.proj(y.transpose(1, 2).reshape(B, L, D)), (k, v)
+
+
+class Block(nn.Module):
+    def __init__(self, cfg: SkeletonModelConfig):
+        super().__init__()
+        self.post_ln = cfg.post_ln
+        self.ln1, self.ln2 = nn.LayerNorm(cfg.d_model), nn.LayerNorm(cfg.d_model)
+        self.attn = CausalSelfAttention(cfg)
+        act = nn.ReLU() if cfg.activation == "relu" else nn.GELU()
+        self.ffn = nn.Sequential(nn.Linear(cfg.d_model, cfg.d_ff), act, nn.Linear(cfg.d_ff, cfg.d_model))
+        self.drop = nn.Dropout(cfg.dropout)
+
+    def forward(self, x: torch.Tensor, past=None):
+        if self.post_ln:
+            a, kv = self.attn(x, past)
+            x = self.ln1(x + self.drop(a))
+            return self.ln2(x + self.drop(self.ffn(x))), kv
+        a, kv = self.attn(self.ln1(x), past)
+        x = x + self.drop(a)
+        return x + self.drop(self.ffn(self.ln2(x))), kv
+
+
+class SkeletonModel(nn.Module):
+    """Shape encoder + prefix-conditioned decoder over the 131-token vocabulary."""
+
+    def __init__(self, cfg: SkeletonModelConfig | None = None):
+        super().__init__()
+        cfg = cfg or SkeletonModelConfig()
+        self.cfg = cfg
+        D = cfg.d_model
+        self.encoder = ShapeEncoder(cfg.encoder)
+        self.cond_proj = nn.Linear(cfg.encoder.width, D)
+        self.tok_emb = nn.Embedding(cfg.vocab_size, D)
+        self.pos_emb = nn.Embedding(cfg.max_len, D)
+        self.seg_emb = nn.Embedding(2, D)
+        self.slot_emb = nn.Embedding(OFFSET + cfg.tokens_per_group, D)
+        self.indicator = nn.Parameter(torch.zeros(cfg.max_joints + 1, D))
+        self.drop = nn.Dropout(cfg.dropout)
+        self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layers))
+        self.ln_f = nn.Identity() if cfg.post_ln else nn.LayerNorm(D)
+        self.head = nn.Linear(D, cfg.vocab_size, bias=False)
+        for name, m in self.named_modules():
+            if name.startswith("encoder"):
+                continue
+            if isinstance(m, nn.Linear):
+                nn.init.normal_(m.weight, std=0.02)
+                if m.bias is not None:
+                    nn.init.zeros_(m.bias)
+            elif isinstance(m, nn.Embedding):
+                nn.init.normal_(m.weight, std=0.02)
+        nn.init.trunc_normal_(self.indicator, std=0.02)
+
+    # -- embeddings -------------------------------------------------------------------------------------------
+    def encode(self, points: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
+        """(B, N, 3) encoder-frame points, (B, N, 3) normals -> (B, P, encoder width) shape tokens."""
+        return self.encoder(points, normals)
+
+    def embed_prefix(self, shape: torch.Tensor, prefix_indicator: torch.Tensor) -> torch.Tensor:
+        """shape (B, P, De), prefix_indicator (B,) int -> (B, P, D)."""
+        P = shape.shape[1]
+        pos = torch.arange(P, device=shape.device)
+        return (self.cond_proj(shape) + self.seg_emb.weight[0] + self.pos_emb(pos)
+                + self.indicator[prefix_indicator][:, None])
+
+    def embed_tokens(self, tokens: torch.Tensor, indicators: torch.Tensor, start: int = 0) -> torch.Tensor:
+        """tokens (B, T) at skeleton positions start .. start + T - 1 (0 = BOS), indicators (B, T) (-1 = none)
+        -> (B, T, D)."""
+        T = tokens.shape[1]
+        t = torch.arange(start, start + T, device=tokens.device)
+        pos = self.pos_emb(self.cfg.n_prefix + t)
+        cyc = OFFSET + (t - 1).remainder(self.cfg.tokens_per_group)
+        slot = torch.where(tokens < OFFSET, tokens, cyc[None].expand_as(tokens))
+        ind = self.indicator[indicators.clamp_min(0)] * (indicators >= 0)[..., None]
+        return self.tok_emb(tokens) + self.seg_emb.weight[1] + pos + self.slot_emb(slot) + ind
+
+    # -- transformer ------------------------------------------------------------------------------------------
+    def run(self, x: torch.Tensor, cache: KVCache | None = None) -> tuple[torch.Tensor, KVCache]:
+        """x (B, L, D) embeddings continuing ``cache`` -> (logits (B, L, V), new cache)."""
+        x = self.drop(x)
+        new: KVCache = []
+        for i, blk in enumerate(self.blocks):
+            x, kv = blk(x, None if cache is None else cache[i])
+            new.append(kv)
+        return self.head(self.ln_f(x)), new
+
+    def forward(self, points, normals, tokens, indicators, prefix_indicator, targets=None):
+        """Teacher forcing. points/normals (B, N, 3); tokens (B, T) starting with BOS, PAD-padded; indicators (B, T);
+        prefix_indicator (B,). Returns logits (B, T, V) (position t predicts token t + 1) and, when ``targets``
+        (B, T) is given (PAD = ignored), the mean cross-entropy."""
+        shape = self.encode(points, normals)
+        x = torch.cat([self.embed_prefix(shape, prefix_indicator), self.embed_tokens(tokens, indicators)], dim=1)
+        logits, _ = self.run(x)
+        logits = logits[:, shape.shape[1]:]
+        if targets is None:
+            return logits
+        loss = F.cross_entropy(logits.reshape(-1, logits.shape[-1]).float(), targets.reshape(-1), ignore_index=PAD)
+        return logits, loss
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())

@@ -1,0 +1,1 @@
+"""Outgoing webhooks: Standard Webhooks signing (signing.py), delivery with retries and an SSRF guard (delivery.py)."""

@@ -1,0 +1,67 @@
+"""Video evidence: reading and resampling, masks on white and cluttered backgrounds, LK tracks."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from services.animation import masks, tracks
+from services.animation.flow import dense_flow
+from services.animation.synthetic import noise_background
+from services.animation.video import VideoError, read_clip, write_video
+
+
+def _disc_clip(T=12, size=128, background=None):
+    """A textured disc moving right 2 px per frame; returns (frames, true masks)."""
+    rng = np.random.default_rng(0)
+    texture = cv2.GaussianBlur(rng.uniform(0, 255, (size, size, 3)).astype(np.float32), (0, 0), 2).astype(np.uint8)
+    yy, xx = np.mgrid[:size, :size]
+    frames, truth = [], []
+    for t in range(T):
+        cx = 40 + 2 * t
+        m = (xx - cx) ** 2 + (yy - 64) ** 2 < 22 ** 2
+        f = np.full((size, size, 3), 255, np.uint8) if background is None else background.copy()
+        f[m] = np.roll(texture, 2 * t, axis=1)[m]
+        frames.append(f)
+        truth.append(m)
+    return np.stack(frames), np.stack(truth)
+
+
+def test_video_round_trip_and_resampling(tmp_path):
+    frames = np.zeros((30, 48, 64, 3), np.uint8)
+    frames[:, :, :, 0] = np.arange(30)[:, None, None] * 8  # the red level encodes the frame index
+    write_video(tmp_path / "v.mp4", frames, 30)
+    clip = read_clip(tmp_path / "v.mp4", fps=10, max_seconds=0.75, keep_source=True)
+    assert clip.source_index.tolist() == [0, 3, 6, 9, 12, 15, 18, 21]
+    assert clip.source_frames.shape[0] == 22
+    assert np.abs(clip.frames[:, :, :, 0].mean(axis=(1, 2)) - clip.source_index * 8).max() < 4  # neighbours: 8 apart
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i in range(5):
+        cv2.imwrite(str(folder / f"f{i:03d}.png"), frames[i])
+    assert read_clip(folder, fps=10, max_side=32).frames.shape == (5, 24, 32, 3)
+    with pytest.raises(VideoError):
+        read_clip(tmp_path / "missing.mp4")
+
+
+def test_white_rule_and_static_background_masks():
+    frames, truth = _disc_clip()
+    assert masks.choose_method(frames) == "white"
+    white, method = masks.foreground_masks(frames, truth[0])
+    assert method == "white" and (white == truth).mean() > 0.999
+    frames, truth = _disc_clip(background=noise_background(128, 128))
+    assert masks.choose_method(frames) == "static"
+    seed = truth[0]
+    got, method = masks.foreground_masks(frames, seed, backward_flow=dense_flow(frames, backward=True))
+    assert method == "static"
+    iou = (got & truth).sum(axis=(1, 2)) / (got | truth).sum(axis=(1, 2))
+    assert iou.min() > 0.93
+
+
+def test_lk_tracks_follow_the_disc_and_stop_at_its_edge():
+    frames, truth = _disc_clip()
+    start = np.array([[40.0, 64.0], [30.0, 64.0], [58.0, 64.0]], np.float32)  # centre, inside, 4 px from the edge
+    trk, valid = tracks.track(frames, start, list(truth), inset=6.0)
+    assert valid[:, 0].all() and valid[:, 1].all()
+    np.testing.assert_allclose(trk[-1, :2, 0], start[:2, 0] + 2 * (len(frames) - 1), atol=0.3)
+    assert not valid[0, 2]  # starts closer than the inset to the mask's edge

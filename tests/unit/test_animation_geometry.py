@@ -1,0 +1,74 @@
+"""Posing, projection and ray casting of services/animation against independent references."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from services.animation import synthetic
+from services.animation.camera import from_preset, look_at
+from services.animation.deform import SurfacePoints, joint_transforms, max_influences, pose_mesh, sample_faces, skin
+from services.animation.render import preset_of
+from services.animation.visibility import joint_anchors, visible_vertices
+from services.assets.cameras import PRESETS
+from services.rig.kinematics import pose_vertices
+
+
+@pytest.fixture(scope="module")
+def tube():
+    return synthetic.tube(bones=3, rings=16, segments=10)
+
+
+def test_topk_skinning_equals_dense_lbs(tube):
+    V, F, rig = tube
+    rng = np.random.default_rng(0)
+    q = Rotation.from_rotvec(rng.normal(0, 0.4, (5 * rig.num_joints, 3))).as_quat().reshape(5, rig.num_joints, 4)
+    tr = rng.normal(0, 0.1, (5, 3))
+    ref, ref_j = pose_vertices(torch.as_tensor(V, dtype=torch.float64), torch.as_tensor(rig.weights, dtype=torch.float64),
+                               torch.as_tensor(rig.joints, dtype=torch.float64), rig.parents.tolist(),
+                               torch.as_tensor(q), torch.as_tensor(tr))
+    ours, ours_j = pose_mesh(V, rig.weights, rig.joints, rig.parents, q, tr)
+    assert max_influences(rig.weights) <= 4
+    np.testing.assert_allclose(ours, ref.numpy(), atol=1e-5)
+    np.testing.assert_allclose(ours_j, ref_j.numpy(), atol=1e-5)
+
+
+def test_barycentric_points_follow_their_face(tube):
+    V, F, rig = tube
+    face, bary = sample_faces(V, F, 50, np.random.default_rng(1))
+    assert np.allclose(bary.sum(axis=1), 1) and (bary >= 0).all()
+    pts = SurfacePoints.on_faces(V, F, rig.weights, face, bary)
+    corner = SurfacePoints.on_faces(V, F, rig.weights, face, np.eye(3)[np.zeros(50, int)])
+    np.testing.assert_allclose(corner.rest.numpy(), V[F[face, 0]], atol=1e-6)
+    q = np.tile(np.array([0, 0, 0, 1.0]), (1, rig.num_joints, 1))
+    R, t, _ = joint_transforms(torch.as_tensor(rig.joints), rig.parents.tolist(), torch.as_tensor(q, dtype=torch.float32),
+                               torch.zeros(1, 3))
+    np.testing.assert_allclose(skin(pts, R, t)[0].numpy(), pts.rest.numpy(), atol=1e-6)  # rest pose is identity
+
+
+def test_presets_match_the_assets_cameras():
+    p = np.random.default_rng(0).normal(0, 0.3, (20, 3))
+    for name, ref in PRESETS.items():
+        cam = from_preset(name, 640, 480)
+        uv, z = cam.project(torch.as_tensor(p))
+        px, depth = ref.project(p, 640, 480)
+        np.testing.assert_allclose(uv.numpy() + 0.5, px, atol=1e-6)  # ours: pixel centres at integers
+        np.testing.assert_allclose(z.numpy(), depth, atol=1e-9)
+        back = from_preset(preset_of(cam), 640, 480)
+        np.testing.assert_allclose(back.rotation, cam.rotation, atol=1e-9)
+        np.testing.assert_allclose(back.translation, cam.translation, atol=1e-9)
+
+
+def test_ray_casting_finds_the_visible_cap_of_a_sphere():
+    m = trimesh.creation.icosphere(4)
+    V, F = np.asarray(m.vertices), np.asarray(m.faces)
+    cam = look_at((0, 0, 3), fov=0.69, width=256, height=256)
+    vis = visible_vertices(cam, V, F)
+    expected = V[:, 2] > 1 / 3  # tangent cone from distance 3 to a unit sphere
+    clear = np.abs(V[:, 2] - 1 / 3) > 0.05  # away from the horizon, where facets decide
+    assert (vis == expected)[clear].all() and (vis == expected).mean() > 0.97
+    hits = joint_anchors(cam, np.array([[0.0, 0.0, 0.0], [0.02, 0.01, 0.0], [0.0, 0.0, 2.5]]), V, F)
+    assert hits.count.tolist() == [1, 1, 0]  # inside: behind one surface (the first ray meets a vertex), outside: none
+    assert hits.s[0] == pytest.approx(2 / 3, abs=2e-3)  # first hit near (0, 0, 1)

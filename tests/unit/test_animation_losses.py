@@ -1,0 +1,64 @@
+"""The silhouette chamfer and the temporal priors of the motion optimiser."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from scipy.spatial.transform import Rotation
+
+from services.animation import losses
+from services.animation.silhouette import MaskTarget, coverage_pairs, coverage_term, outside_term, sample_density
+
+
+def _square_case(offset: float):
+    """A 40 x 40 px square mask at 128 px and a dense grid of samples covering it, shifted by ``offset`` px."""
+    mask = np.zeros((1, 512, 512), bool)
+    mask[0, 160:320, 160:320] = True  # 160 px at 512 = 40 px at 128
+    target = MaskTarget.from_masks(mask, 128, 128)
+    g = torch.linspace(40 - 0.5 + 0.25, 80 - 0.5 - 0.25, 80)
+    uv = torch.stack(torch.meshgrid(g, g, indexing="xy"), -1).reshape(1, -1, 2) + offset
+    return target, uv
+
+
+def test_silhouette_terms_measure_offsets_in_pixels():
+    target, uv = _square_case(0.0)
+    density = sample_density(uv[0], target)
+    assert abs(density - 4.0) < 0.3  # 80 x 80 samples on 40 x 40 pixels
+    radius = 0.75 / math.sqrt(density)
+    aligned = float(outside_term(uv, target, density) + coverage_term(uv, coverage_pairs(uv, target, radius), radius))
+    assert aligned < 0.05
+    for d in (1.0, 2.0):
+        out = float(outside_term(uv + d, target, density))
+        cov = float(coverage_term(uv + d, coverage_pairs(uv + d, target, radius), radius))
+        # a diagonal shift by d moves two of the four sides out and two in by d: about d/2 each way per perimeter
+        assert 0.3 * d < out < 0.8 * d and 0.3 * d < cov < 0.8 * d
+
+
+def test_silhouette_gradients_pull_samples_back():
+    target, uv = _square_case(3.0)
+    density = sample_density(_square_case(0.0)[1][0], target)
+    uv.requires_grad_(True)
+    radius = 0.75 / math.sqrt(density)
+    loss = outside_term(uv, target, density) + coverage_term(uv, coverage_pairs(uv, target, radius), radius)
+    loss.backward()
+    assert (uv.grad.sum(dim=(0, 1)) > 0).all()  # descending moves the samples back towards -x, -y
+
+
+def test_temporal_priors():
+    rng = np.random.default_rng(0)
+    still = torch.as_tensor(np.tile(Rotation.random(5, random_state=1).as_quat(), (6, 1, 1)), dtype=torch.float32)
+    assert float(losses.rotation_smoothness(still)) < 1e-10
+    assert float(losses.rotation_acceleration(still)) < 1e-10
+    assert float(losses.coherence(still, [-1, 0, 1, 1, 3])) < 1e-10
+    theta = 0.05
+    step = torch.as_tensor(Rotation.from_rotvec([[0, 0, theta * t] for t in range(4)]).as_quat(), dtype=torch.float32)
+    assert abs(float(losses.rotation_smoothness(step[:, None])) - theta ** 2) < 1e-5  # chordal form ~ theta^2
+    assert float(losses.rotation_acceleration(step[:, None])) < 1e-10  # constant angular velocity
+    flip = step.clone()
+    flip[2] = -flip[2]  # q and -q are the same rotation
+    assert abs(float(losses.rotation_smoothness(flip[:, None])) - theta ** 2) < 1e-5
+    assert float(losses.rotation_acceleration(flip[:, None])) < 1e-10
+    x = torch.as_tensor(rng.normal(size=(3, 2)), dtype=torch.float32)
+    assert float(losses.charbonnier(torch.zeros(3, 2), 1.0).abs().max()) == 0.0
+    assert torch.all(losses.charbonnier(x, 1.0) <= x.norm(dim=-1))

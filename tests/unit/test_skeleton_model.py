@@ -1,0 +1,152 @@
+"""Skeleton network (tiny configs): shapes, KV cache = no cache, grammar validity under random logits, overfit one
+sample, end-to-end Rig in the mesh frame, checkpoint loading."""
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from services.skeleton.generate import allowed_tokens, decode, generate_rig, shape_input, tokens_to_skeleton
+from services.skeleton.model import SkeletonModel, SkeletonModelConfig
+from services.skeleton.ordering import build_sequence, canonicalize
+from services.skeleton.shape_encoder import ShapeEncoder, ShapeEncoderConfig, to_encoder_frame
+from services.skeleton.tokenizer import BOS, EOS, decode_joints
+
+torch.set_num_threads(1)
+
+
+def tiny(max_joints=8, **kw) -> SkeletonModel:
+    torch.manual_seed(0)
+    enc = ShapeEncoderConfig(width=32, heads=2, num_latents=8, self_layers=1, embed_dim=8, decoder_layers=1)
+    return SkeletonModel(SkeletonModelConfig(encoder=enc, d_model=32, n_layers=2, n_heads=2, d_ff=64,
+                                             max_joints=max_joints, **kw)).eval()
+
+
+def cloud(n=256, seed=0):
+    rng = np.random.default_rng(seed)
+    p = rng.uniform(-0.5, 0.5, (n, 3))
+    nrm = rng.normal(size=(n, 3))
+    return np.concatenate([p, nrm / np.linalg.norm(nrm, axis=1, keepdims=True)], 1).astype(np.float32)
+
+
+def test_shape_encoder_shapes_and_official_config():
+    enc = ShapeEncoder(ShapeEncoderConfig(width=32, heads=2, num_latents=16, self_layers=1, decoder_layers=1))
+    pts = torch.rand(2, 100, 3) * 2 - 1
+    out = enc(pts, torch.nn.functional.normalize(torch.randn(2, 100, 3), dim=-1))
+    assert out.shape == (2, 17, 32) and enc.num_tokens == 17
+    assert ShapeEncoder().num_tokens == 257  # the default interface: (B, 257, D)
+    off = ShapeEncoderConfig.official()
+    assert (off.width, off.heads, off.num_latents, off.self_layers, off.decoder_layers, off.embed_dim) == \
+        (768, 12, 256, 8, 16, 64)
+    assert enc.fourier.out_dim == 51
+    x = to_encoder_frame(torch.tensor([[0.0, 0, 0], [2, 1, 0]]))
+    assert float(x.abs().max()) == pytest.approx(0.9995)
+
+
+def test_opt350m_shape():
+    c = SkeletonModelConfig.opt350m()
+    assert (c.n_layers, c.d_model, c.n_heads, c.d_ff, c.post_ln, c.activation) == (24, 1024, 16, 4096, True, "relu")
+    assert c.max_len == 663
+
+
+@pytest.mark.parametrize("post_ln", [False, True])
+def test_kv_cache_equals_no_cache(post_ln):
+    model = tiny(post_ln=post_ln, activation="relu" if post_ln else "gelu")
+    with torch.no_grad():
+        shape = model.encode(*shape_input(cloud()))
+        # sampling so the sequence is long and varied; same seed -> same draws when logits agree
+        a = decode(model, shape, strategy="sample", seed=3, use_cache=True)
+        b = decode(model, shape, strategy="sample", seed=3, use_cache=False)
+        assert a == b
+        # and the logits themselves agree position by position
+        from services.skeleton.generate import _full, _prefill, _step
+        logits, cache = _prefill(model, shape)
+        seq = [BOS]
+        for t, tok in enumerate(a[:-1], start=1):
+            ref = _full(model, shape, torch.tensor([seq]))
+            assert torch.allclose(logits, ref, atol=1e-5)
+            seq.append(tok)
+            logits, cache = _step(model, torch.tensor([tok]), t, cache)
+
+
+def test_grammar_never_yields_an_invalid_tree_under_random_logits():
+    rng = np.random.default_rng(0)
+    for trial in range(300):
+        cap = int(rng.integers(2, 12))
+        out: list[int] = []
+        while True:
+            mask = allowed_tokens(out, cap)
+            assert mask.any()
+            logits = rng.normal(size=mask.shape) * 5
+            if rng.random() < 0.3:
+                logits[EOS] += 20  # push for early stops
+            out.append(int(np.argmax(np.where(mask, logits, -np.inf))))
+            if out[-1] == EOS:
+                break
+        joints, parents = decode_joints(out)
+        assert 2 <= len(joints) <= cap and parents[0] == -1
+        assert all(0 <= parents[j] < j for j in range(1, len(parents)))
+        assert np.any(joints[1] != joints[0])
+        pj, pp = tokens_to_skeleton(out)
+        assert len(pj) >= 2 and pp[0] == -1 and all(0 <= pp[j] < j for j in range(1, len(pp)))
+
+
+def test_random_model_generation_is_valid_with_all_strategies():
+    model = tiny(max_joints=6)
+    with torch.no_grad():
+        model.head.weight.mul_(200)  # sharp random logits
+        shape = model.encode(*shape_input(cloud()))
+        for strategy in ("greedy", "sample", "beam"):
+            tok = decode(model, shape, strategy=strategy, beams=3, seed=1)
+            j, p = decode_joints(tok)
+            assert tok[-1] == EOS and 2 <= len(j) <= 6 and p[0] == -1
+            assert all(0 <= p[k] < k for k in range(1, len(p)))
+
+
+def test_overfits_one_sample_and_generates_it():
+    joints = np.array([[0.0, 0.0, 0.0], [0.0, 0.3, 0.0], [0.2, -0.3, 0.1], [-0.2, -0.3, 0.1]])
+    parents = np.array([-1, 0, 0, 0])
+    cj, cp = canonicalize(joints, parents)
+    tok, ind, first = build_sequence(cj, cp)
+    model = tiny(max_joints=8).train()
+    pts = cloud(64)
+    p, n = shape_input(pts)
+    x = torch.tensor(tok)[None]
+    i = torch.tensor(ind)[None]
+    opt = torch.optim.Adam(model.parameters(), lr=5e-3)
+    for _ in range(100):
+        _, loss = model(p, n, x[:, :-1], i[:, :-1], torch.tensor([first]), x[:, 1:])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert loss.item() < 0.05
+    model.eval()
+    out = decode(model, model.encode(p, n))
+    assert [BOS] + out == tok.tolist()
+
+
+def test_generate_rig_is_valid_and_in_the_mesh_frame():
+    model = tiny(max_joints=6)
+    mesh = trimesh.creation.box(extents=(2.0, 4.0, 1.0))
+    mesh.apply_translation((10.0, 0.0, -3.0))
+    rig = generate_rig(model, mesh, max_joints=5)
+    rig.validate()
+    assert 2 <= rig.num_joints <= 5
+    # decoded joints lie in the [-0.5, 0.5] evaluation cube: centre +- half the longest side (4) in the mesh frame
+    assert np.all(np.abs(rig.joints - mesh.bounds.mean(axis=0)) <= 2.0 * 1.01)
+    assert rig.joints[:, 0].mean() > 8.0  # not left at the origin
+
+
+def test_checkpoint_round_trip(tmp_path):
+    from services.skeleton.predict import load_model, predict_skeleton
+    from services.skeleton.train import save_model
+
+    model = tiny(max_joints=6)
+    path = tmp_path / "skeleton-test" / "model.pt"
+    path.parent.mkdir()
+    save_model(model, path, {"note": "test"})
+    loaded = load_model(path)
+    assert loaded is load_model(path)  # cached
+    for a, b in zip(model.state_dict().values(), loaded.state_dict().values()):
+        assert torch.equal(a, b)
+    rig = predict_skeleton(trimesh.creation.icosphere(2), path, max_joints=4)
+    assert 2 <= rig.num_joints <= 4
