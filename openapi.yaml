@@ -37,6 +37,68 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/Problem'
+  /v1/uploads/presign:
+    post:
+      tags:
+      - uploads
+      summary: 'Direct-to-S3 upload: a presigned POST form with a size cap; then call :complete'
+      operationId: presign_upload_v1_uploads_presign_post
+      requestBody:
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/PresignRequest'
+        required: true
+      responses:
+        '201':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/PresignedUpload'
+        default:
+          description: Problem details
+          content:
+            application/problem+json: {}
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+  /v1/uploads/{upload_id}:complete:
+    post:
+      tags:
+      - uploads
+      summary: 'Register a presigned upload once its object is in S3: checked like a direct upload'
+      operationId: complete_upload_v1_uploads__upload_id__complete_post
+      parameters:
+      - name: upload_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Upload Id
+      - name: filename
+        in: query
+        required: false
+        schema:
+          anyOf:
+          - type: string
+            maxLength: 255
+          - type: 'null'
+          title: Filename
+      responses:
+        '201':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Upload'
+        default:
+          content:
+            application/problem+json: {}
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: Problem details
   /v1/uploads/{upload_id}:
     get:
       tags:
@@ -868,6 +930,49 @@ components:
       - sha256
       - url
       title: Output
+    PresignRequest:
+      properties:
+        filename:
+          anyOf:
+          - type: string
+            maxLength: 255
+          - type: 'null'
+          title: Filename
+      additionalProperties: false
+      type: object
+      title: PresignRequest
+    PresignedUpload:
+      properties:
+        id:
+          type: string
+          title: Id
+        url:
+          type: string
+          title: Url
+        fields:
+          additionalProperties:
+            type: string
+          type: object
+          title: Fields
+        max_bytes:
+          type: integer
+          title: Max Bytes
+        expires_at:
+          type: string
+          format: date-time
+          title: Expires At
+        complete_url:
+          type: string
+          title: Complete Url
+      type: object
+      required:
+      - id
+      - url
+      - fields
+      - max_bytes
+      - expires_at
+      - complete_url
+      title: PresignedUpload
     Problem:
       properties:
         type:

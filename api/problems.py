@@ -31,6 +31,7 @@ CODES: dict[str, tuple[int, str]] = {
     "too_many_faces": (422, "The mesh exceeds the face or vertex limit"),
     "clip_too_long": (422, "The video exceeds the duration or resolution limit"),
     "model_unavailable": (422, "The requested model is not installed on this server"),
+    "presign_unsupported": (422, "Direct-to-storage uploads need an S3 blob store"),
     "rate_limited": (429, "Too many requests"),
     "too_many_active_jobs": (429, "Too many queued or running jobs for this tenant"),
     "internal_error": (500, "Internal server error"),

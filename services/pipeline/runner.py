@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 from services.pipeline import flow
+from services.storage.blob_keys import job_key
 
 log = logging.getLogger("puppeteer3d.pipeline")
 
@@ -64,7 +65,7 @@ class StageContext:
         return dest
 
     def put_output(self, name: str, kind: str, media_type: str, data: bytes | Path) -> None:
-        key = f"jobs/{self.job.id}/{self.stage}/{name}"
+        key = job_key(self.job.id, self.stage, name)
         payload = Path(data).read_bytes() if isinstance(data, Path) else data
         info = self.blobs.put_bytes(key, payload, media_type)
         self.store.add_output(self.job.id, {"name": name, "kind": kind, "media_type": media_type,

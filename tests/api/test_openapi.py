@@ -18,4 +18,5 @@ def test_the_served_routes_are_the_documented_set(harness):
                                     "/v1/jobs/{job_id}:cancel", "/v1/jobs/{job_id}/outputs/{name}", "/healthz", "/readyz",
                                     "/v1/jobs/{job_id}/deliveries", "/v1/jobs/{job_id}/viewer",
                                     "/v1/jobs/{job_id}/viewer/files/{name}", "/v1/webhooks",
-                                    "/v1/webhooks/{webhook_id}", "/v1/webhooks/{webhook_id}:rotate-secret"}
+                                    "/v1/webhooks/{webhook_id}", "/v1/webhooks/{webhook_id}:rotate-secret",
+                                    "/v1/uploads/presign", "/v1/uploads/{upload_id}:complete"}

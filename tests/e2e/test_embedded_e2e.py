@@ -45,3 +45,21 @@ def test_cancel_a_queued_job(service):
     final = [service.poll(j["id"]) for j in jobs]
     assert [j["status"] for j in final] == ["succeeded", "succeeded", "cancelled"]
     assert final[-1]["outputs"] == []
+
+
+def test_render_job_gives_the_eight_first_frame_images(service):
+    from io import BytesIO
+
+    from PIL import Image
+
+    mesh = REPO / "examples" / "fish" / "fish.glb"
+    up = service.client.post("/v1/uploads", files={"file": ("fish.glb", mesh.read_bytes())}).json()
+    job = service.client.post("/v1/jobs", json={"type": "render", "inputs": {"mesh": up["id"]},
+                                                "options": {"width": 128, "height": 96}}).json()
+    done = service.poll(job["id"])
+    assert done["status"] == "succeeded", done["error"]
+    pngs = [o for o in done["outputs"] if o["media_type"] == "image/png"]
+    assert len(pngs) == 8 and {o["name"] for o in pngs} >= {"render_front.png", "render_back_left.png"}
+    image = Image.open(BytesIO(service.client.get(pngs[0]["url"]).content))
+    assert image.size == (128, 96)
+    assert len(set(image.convert("L").getdata())) > 10  # the mesh is drawn, not a blank frame
