@@ -104,9 +104,11 @@ def _processed_bones(joints: np.ndarray, parents: np.ndarray) -> tuple[np.ndarra
 
 def score_skeleton(asset: Asset, predictor: SkeletonPredictor) -> dict:
     """Per-asset record: status 'ok' with the three distances x 100 and joint counts, or 'failed' with the error."""
-    frame = eval_frame(asset.mesh)[0]
+    frame, samples, _ = eval_frame(asset.mesh)
     gt_joints, gt_bones = _processed_bones(np.clip(frame.apply(asset.rig.joints), -0.5, 0.5), asset.rig.parents)
     record = {"name": asset.name, "joints_gt": int(len(gt_joints))}
+    # what --plots draws (services.eval.plots), in the evaluation frame; evaluate() pops it from the JSON record
+    record["overlay"] = {"gt_joints": gt_joints, "gt_bones": gt_bones, "points": frame.apply(samples[::4])}
     start = time.perf_counter()
     try:
         pred = predictor(asset.mesh)
@@ -123,6 +125,7 @@ def score_skeleton(asset: Asset, predictor: SkeletonPredictor) -> dict:
     record.update({k: 100.0 * v for k, v in dist.items()}, status="ok", joints_pred=int(len(pred_joints)))
     record["joint_count_error"] = abs(record["joints_pred"] - record["joints_gt"])
     record["prediction"] = pred
+    record["overlay"].update(pred_joints=pred_joints, pred_bones=pred_bones)
     return record
 
 
@@ -221,10 +224,12 @@ def evaluate(
     predictor: Callable,
     modelsresource: bool = False,
     save_predictions: str | Path | None = None,
+    plots: str | Path | None = None,
 ) -> dict:
     """Score every asset; returns {"summary": {...}, "assets": [...]} (JSON-ready: predictions are not kept).
 
-    ``save_predictions`` writes each predicted rig as DIR/<asset name>_rig.txt (RigNet format).
+    ``save_predictions`` writes each predicted rig as DIR/<asset name>_rig.txt (RigNet format); ``plots`` writes the
+    PNGs of services.eval.plots.write_plots into DIR (per-asset bars; skeleton: overlays of the worst assets).
     """
     if task == "skeleton":
         records = [score_skeleton(a, predictor) for a in assets]
@@ -233,17 +238,27 @@ def evaluate(
         threshold = THRESHOLD_MODELSRESOURCE if modelsresource else THRESHOLD
         records = [score_skin(a, predictor, threshold) for a in assets]
         keys = SKIN_KEYS
+    overlays = []
     for r in records:
         pred = r.pop("prediction", None)
+        overlay = r.pop("overlay", None)
+        if overlay is not None:
+            overlays.append(dict(overlay, name=r["name"], status=r["status"], cd_j2j=r.get("cd_j2j")))
         if save_predictions is not None and pred is not None:
             out = Path(save_predictions) / f"{r['name']}_rig.txt"
             out.parent.mkdir(parents=True, exist_ok=True)
             write_rignet(pred, out)
-    return {"summary": summarize(records, keys), "assets": records}
+    result = {"summary": summarize(records, keys), "assets": records}
+    if plots is not None:
+        from services.eval.plots import write_plots
+
+        for path in write_plots(task, result, overlays, plots):
+            print(f"wrote {path}", file=sys.stderr)
+    return result
 
 
 def main(argv: list[str] | None = None) -> int:
-    """CLI: ``eval skeleton|skin --data DIR [--model SPEC] [--json OUT] [--save-predictions DIR]
+    """CLI: ``eval skeleton|skin --data DIR [--model SPEC] [--json OUT] [--save-predictions DIR] [--plots DIR]
     [--modelsresource] [--split train|validation]``; prints the table, returns 0 (1 when no asset was found)."""
     ap = argparse.ArgumentParser(prog="puppeteer3d eval", description=__doc__.splitlines()[0])
     ap.add_argument("task", choices=("skeleton", "skin"))
@@ -251,6 +266,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", default="default", help="default | geometric | module.path:function")
     ap.add_argument("--json", help="write {summary, assets} here")
     ap.add_argument("--save-predictions", help="write predicted rigs here as RigNet txt")
+    ap.add_argument("--plots", help="write PNG plots here (per-asset bars; skeleton: overlays of the worst cases)")
     ap.add_argument("--modelsresource", action="store_true", help="skin threshold 0.35 instead of 0.15")
     ap.add_argument("--split", choices=("train", "validation"), help="keep only assets of this split (services.data.split)")
     args = ap.parse_args(argv)
@@ -261,7 +277,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     assets = [load_source(s) for s in sources]
     result = evaluate(args.task, assets, resolve_predictor(args.task, args.model), args.modelsresource,
-                      args.save_predictions)
+                      args.save_predictions, args.plots)
     keys = SKELETON_KEYS if args.task == "skeleton" else SKIN_KEYS
     print(format_table(result["assets"], result["summary"], keys))
     if args.json:
