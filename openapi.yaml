@@ -75,6 +75,7 @@ paths:
         required: true
         schema:
           type: string
+          pattern: ^upl_[0-9a-f]{32}$
           title: Upload Id
       - name: filename
         in: query

@@ -6,11 +6,11 @@ import os
 import tempfile
 import uuid
 from datetime import datetime, timedelta, timezone
-from pathlib import Path
+from pathlib import Path as FilePath
 
 from urllib.parse import quote
 
-from fastapi import APIRouter, Depends, Query, Request
+from fastapi import APIRouter, Depends, Path, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
@@ -51,7 +51,7 @@ async def _create_upload(request: Request, tenant_id: str, be) -> tuple[int, dic
         raise Problem("invalid_request", "the multipart field 'file' is missing")
     limits = be.settings.limits
     fd, tmp_name = tempfile.mkstemp(prefix="p3d-upload-")
-    tmp = Path(tmp_name)
+    tmp = FilePath(tmp_name)
     try:
         with os.fdopen(fd, "wb") as out:
             while chunk := await part.read(1 << 20):
@@ -75,11 +75,14 @@ async def _create_upload(request: Request, tenant_id: str, be) -> tuple[int, dic
     return 201, upload_body(row), {"Location": f"/v1/uploads/{row.id}"}
 
 
+UPLOAD_ID_PATTERN = r"^upl_[0-9a-f]{32}$"
+
+
 def new_upload_id() -> str:
     return "upl_" + uuid.uuid4().hex
 
 
-async def _probe(path: Path, limits):
+async def _probe(path: FilePath, limits):
     try:
         return await run_in_threadpool(probe_upload, path, limits)
     except InputRejected as exc:
@@ -124,7 +127,7 @@ async def presign_upload(request: Request, spec: PresignRequest, tenant_id: str 
 
 @router.post("/{upload_id}:complete", status_code=201, response_model=Upload,
              summary="Register a presigned upload once its object is in S3: checked like a direct upload")
-async def complete_upload(upload_id: str, filename: str | None = Query(None, max_length=255),
+async def complete_upload(upload_id: str = Path(pattern=UPLOAD_ID_PATTERN), filename: str | None = Query(None, max_length=255),
                           tenant_id: str = Depends(tenant), be=Depends(backend)):
     existing = await run_in_threadpool(be.store.get_upload, tenant_id, upload_id)
     if existing is not None:
@@ -132,7 +135,7 @@ async def complete_upload(upload_id: str, filename: str | None = Query(None, max
     key = upload_key(tenant_id, upload_id)  # the tenant is in the key: another tenant's id finds nothing
     limits = be.settings.limits
     fd, tmp_name = tempfile.mkstemp(prefix="p3d-upload-")
-    tmp = Path(tmp_name)
+    tmp = FilePath(tmp_name)
     try:
         def fetch() -> tuple[int, str]:
             digest, size = hashlib.sha256(), 0

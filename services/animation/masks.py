@@ -112,7 +112,9 @@ def static_masks(frames: np.ndarray, seed: np.ndarray, backward_flow: np.ndarray
     background. Elsewhere a pixel is foreground when it differs from frame 0 by more than the video's noise;
     inside that hole GrabCut decides, on a crop around it, from a trimap: sure background and foreground where
     the difference decides outside the hole, and inside it the previous mask carried forward by flow as the
-    probable side. Returns (T, H, W) bool.
+    probable side. A second pass decides by difference, on frames after the first, the hole pixels that at least
+    a fifth of the frames showed uncovered.
+    Returns (T, H, W) bool.
     """
     T, H, W = frames.shape[:3]
     r = max(1, int(round(margin * np.hypot(H, W))))
@@ -139,10 +141,24 @@ def static_masks(frames: np.ndarray, seed: np.ndarray, backward_flow: np.ndarray
             cv2.grabCut(cv2.cvtColor(np.ascontiguousarray(frames[t, y0:y1, x0:x1]), cv2.COLOR_RGB2BGR), crop, None,
                         bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
             gc[y0:y1, x0:x1] = crop
-        fg = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
-        fg = cv2.morphologyEx(cv2.morphologyEx(fg.astype(np.uint8), cv2.MORPH_OPEN, k), cv2.MORPH_CLOSE, k) > 0
-        out[t] = _drop_specks(fg)
+        out[t] = _clean((gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD))
+    # Second pass: where the object moved away at some frame, that frame showed the background behind it: average
+    # those views into a background plate for the hole, and decide those pixels by difference as well.
+    clear = np.stack([cv2.dilate(m.astype(np.uint8), k, iterations=2) == 0 for m in out]) & hole
+    seen = clear.sum(axis=0)
+    plate = (frames.astype(np.float32) * clear[..., None]).sum(axis=0) / np.maximum(seen, 1)[..., None]
+    revealed = seen >= max(2, 0.2 * T)  # a plate from a few views would carry every miss of the first pass
+    for t in range(1, T):  # frame 0 shows the object over the whole hole
+        d = cv2.GaussianBlur(np.abs(frames[t].astype(np.float32) - plate).max(axis=-1), (3, 3), 0)
+        out[t] = _clean(np.where(revealed, d > thr, out[t]))
     return out
+
+
+def _clean(mask: np.ndarray) -> np.ndarray:
+    """Morphological opening then closing (3 x 3), then :func:`_drop_specks`."""
+    k = np.ones((3, 3), np.uint8)
+    m = cv2.morphologyEx(cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, k), cv2.MORPH_CLOSE, k) > 0
+    return _drop_specks(m)
 
 
 def foreground_masks(frames: np.ndarray, seed: np.ndarray, *, method: str = "auto",

@@ -1,4 +1,5 @@
-"""Video evidence for the optimiser: foreground masks, and 2-D tracks of visible vertices and of joint anchors.
+"""Video evidence for the optimiser: foreground masks, 2-D tracks of visible vertices and of joint anchors, and
+dense optical flow between consecutive frames.
 
 The tracked points are chosen on the rest pose seen by the camera in the first frame: vertices that nothing
 hides (ray casting), spread over the image one per grid cell where the image has texture to track, plus for each
@@ -10,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable
 
+import cv2
 import numpy as np
 import torch
 
@@ -29,6 +31,7 @@ class ObserveConfig:
     min_texture: float = 1e-3        # Shi-Tomasi score below which a vertex is not tracked
     fb_threshold: float = 1.0        # pixels at 512 on the long side
     inset: float = 3.0               # pixels at 512: tracks stop this close to the mask's edge
+    flow_side: int = 256             # long side of the dense forward flow for the flow term; 0: no flow
     seed: int = 0
 
 
@@ -88,7 +91,13 @@ def observe(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, weights
     if source is not None:
         trk, valid = trk[source_index], valid[source_index]
     tw = np.concatenate([np.ones(len(chosen)), np.full(len(anchored), config.joint_track_weight)]).astype(np.float32)
-    obs = Observations(camera, trk, valid, tw, masks)
+    flow = None
+    if config.flow_side > 0:
+        scale = config.flow_side / max(W, H)
+        size = (max(1, round(W * scale)), max(1, round(H * scale)))
+        small = np.stack([cv2.resize(f, size, interpolation=cv2.INTER_AREA) for f in frames])
+        flow = flow_mod.dense_flow(small)
+    obs = Observations(camera, trk, valid, tw, masks, flow)
     info = {"mask_method": method, "vertex_tracks": int(len(chosen)), "joint_tracks": int(len(anchored)),
             "tracks_alive_at_end": float(valid[-1].mean()) if len(valid[-1]) else 0.0}
     return obs, points, info

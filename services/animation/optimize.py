@@ -23,7 +23,9 @@ import torch
 from services.animation import losses
 from services.animation.camera import Camera
 from services.animation.deform import SurfacePoints, joint_transforms, skin
-from services.animation.silhouette import MaskTarget, coverage_pairs, coverage_term, outside_term, sample_density
+from services.animation.silhouette import (MaskTarget, coverage_pairs, coverage_term, outside_term, sample_density,
+                                           signed_distance)
+from services.animation.visibility import point_visible
 
 REFERENCE = 256.0
 
@@ -65,6 +67,7 @@ class Config:
     blowup: float = 2.0
     translation_lr_scale: float = 1.0
     coverage_refresh: int = 4  # iterations between re-assignments of uncovered mask-edge pixels to samples
+    depth_tolerance: float = 0.02  # depth slack of the flow term's visibility test (longest side of the mesh: 1)
     seed: int = 0
 
 
@@ -100,6 +103,10 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
     tracks = torch.as_tensor(obs.tracks, dtype=torch.float32) * track_scale
     valid = torch.as_tensor(obs.valid)
     tw = torch.as_tensor(obs.track_weight, dtype=torch.float32)
+    use_flow = obs.flow is not None and config.weights.flow > 0 and T > 1
+    if use_flow:
+        flow = torch.as_tensor(obs.flow, dtype=torch.float32).permute(0, 3, 1, 2)  # (T-1, 2, h, w)
+        flow_scale = obs.flow.shape[2] / cam.width  # track pixels -> flow pixels
 
     q = torch.zeros(T - 1, J, 4)
     q[..., 3] = 1.0
@@ -126,6 +133,14 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
             R0, tr0, _ = joint_transforms(jt, parents, full()[0][:1], torch.zeros(1, 3))
             density = sample_density(scam.project(skin(sub, R0, tr0))[0][0], target)
         radius = max(0.5, 0.75 / math.sqrt(density))
+        if use_flow:  # which tracked points the current estimate shows at each frame (fixed for the stage)
+            with torch.no_grad():
+                R, t, _ = joint_transforms(jt, parents, *full())
+                uv_v, z_v = scam.project(skin(track_points, R, t))
+                uv_o, z_o = scam.project(skin(sub, R, t))
+                seen = point_visible(uv_v, z_v, uv_o, z_o, cell=1.5 / math.sqrt(density), tol=config.depth_tolerance)
+                seen &= signed_distance(uv_v, target.sdf) < -0.5  # on the object in the video too
+            flow_visible = seen[:-1]
 
         pairs = None
 
@@ -148,6 +163,10 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
             }
             total = (w.track * terms["track"] + w.outside * terms["outside"] + w.coverage * terms["coverage"]
                      + w.smooth * terms["rotation"] + w.coherence * terms["coherence"] + w.root * terms["root"])
+            if use_flow:
+                terms["flow"] = losses.flow_term(uv_t * (flow_scale / track_scale), flow, flow_visible) \
+                    * (REFERENCE / max(flow.shape[-2:]))
+                total = total + w.flow * terms["flow"]
             return total, terms
 
         def make_opt():

@@ -73,7 +73,7 @@ def read_clip(path, *, fps: float = 10.0, max_seconds: float = 5.0, max_side: in
     if not images:
         raise VideoError(f"{path} has no frames")
     times = np.asarray(times)
-    wanted = np.arange(0.0, min(max_seconds, times[-1] + 0.5 / fps), 1.0 / fps)
+    wanted = np.arange(0.0, min(max_seconds, times[-1] + 0.5 / src_fps), 1.0 / fps)
     wanted = wanted[wanted < max_seconds - 1e-9]
     index = np.abs(times[None, :] - wanted[:, None]).argmin(axis=1)
     frames = np.stack([images[i] for i in index])

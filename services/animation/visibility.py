@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 from services.animation.camera import Camera
 
@@ -114,3 +115,25 @@ def joint_anchors(camera: Camera, joints: np.ndarray, vertices: np.ndarray, face
     occluded when the ray meets more than 2 surfaces before it (``count > 2``).
     """
     return cast(camera, joints, vertices, faces)
+
+
+def point_visible(uv: torch.Tensor, depth: torch.Tensor, occ_uv: torch.Tensor, occ_depth: torch.Tensor,
+                  cell: float, tol: float) -> torch.Tensor:
+    """Per-frame visibility of points against a z-buffer splatted from other surface points (no gradients).
+
+    uv (T, N, 2), depth (T, N) the points; occ_uv (T, M, 2), occ_depth (T, M) dense surface samples; ``cell`` the
+    z-buffer's cell size in pixels (about the samples' spacing), ``tol`` the depth slack. Returns (T, N) bool:
+    no sample in the point's cell is nearer than its depth minus ``tol``.
+    """
+    T = uv.shape[0]
+    lo = torch.minimum(uv.reshape(-1, 2).min(0).values, occ_uv.reshape(-1, 2).min(0).values)
+    gw = int(((torch.maximum(uv.reshape(-1, 2).max(0).values, occ_uv.reshape(-1, 2).max(0).values) - lo)
+              / cell).max()) + 2
+
+    def key(p):
+        c = ((p - lo) / cell).long().clamp(0, gw - 1)
+        return c[..., 1] * gw + c[..., 0] + torch.arange(T).unsqueeze(1) * gw * gw
+
+    zbuf = torch.full((T * gw * gw,), float("inf"))
+    zbuf.scatter_reduce_(0, key(occ_uv).reshape(-1), occ_depth.reshape(-1), reduce="amin")
+    return depth <= zbuf[key(uv)] + tol

@@ -47,7 +47,8 @@ def test_presigned_upload_then_complete(s3_client):
 
 def test_complete_rejects_bad_or_missing_objects_and_deletes_them(s3_client):
     client, backend = s3_client(upload_bytes=100_000)
-    assert_problem(client.post("/v1/uploads/upl_never:complete"), 404, "not_found")
+    assert_problem(client.post(f"/v1/uploads/upl_{'0' * 32}:complete"), 404, "not_found")
+    assert_problem(client.post("/v1/uploads/upl_not-hex:complete"), 422, "validation_error")
     bad = client.post("/v1/uploads/presign", json={}).json()
     post_form(bad, b"this is not a mesh at all" * 10)
     assert_problem(client.post(bad["complete_url"]), 415, "unsupported_media_type")

@@ -31,8 +31,10 @@ def test_silhouette_terms_measure_offsets_in_pixels():
     for d in (1.0, 2.0):
         out = float(outside_term(uv + d, target, density))
         cov = float(coverage_term(uv + d, coverage_pairs(uv + d, target, radius), radius))
-        # a diagonal shift by d moves two of the four sides out and two in by d: about d/2 each way per perimeter
-        assert 0.3 * d < out < 0.8 * d and 0.3 * d < cov < 0.8 * d
+        # a diagonal shift by d moves two of the four sides out and two in by d: per unit of perimeter, about
+        # d / 2 outside (plus the small far-off pull) and (d - radius) / 2 uncovered inside
+        assert 0.5 * d < out < 0.7 * d
+        assert 0.7 * (d - radius) / 2 < cov < 1.3 * (d - radius) / 2
 
 
 def test_silhouette_gradients_pull_samples_back():

@@ -1,0 +1,81 @@
+"""End to end: recover a known motion from a rendered video (the synthetic protocol), cancel, pick the camera."""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from services.animation import raster
+from services.animation.animate import AnimateConfig, Cancelled, animate
+from services.animation.camera import from_preset
+from services.animation.camera_fit import choose_preset, refine, silhouette_iou
+from services.animation.optimize import Config, Stage
+from services.animation.protocol import render_case, run_case, tube_case
+from services.animation.video import write_video
+
+SMALL = AnimateConfig(work_side=256, samples=1600, optimize=Config(stages=(Stage(64, 800, 60, 3e-2),
+                                                                           Stage(128, 1600, 40, 1e-2))))
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.mark.parametrize("background", ["white", "noise"])
+def test_recovers_a_known_motion(background):
+    """A 3-bone tube bending in and out of the image plane, 2 s at 30 fps, recovered at 10 fps from 256 px."""
+    r = run_case(tube_case(seconds=2.0, background=background), size=256, config=SMALL)
+    assert r["frames"] == 20 and r["mask_method"] == ("white" if background == "white" else "static")
+    assert r["joint_error_pct"] < 3.5  # measured 2.3 (white) and 2.0 (noise) % of the bbox diagonal
+    assert r["iou"] > 0.94 and r["iou_min"] > 0.9  # measured 0.965 / 0.958 means
+    assert r["jitter_ratio"] < 3.0
+
+
+def test_progress_and_cancellation(tmp_path):
+    case = tube_case(seconds=1.0)
+    write_video(tmp_path / "clip.mp4", render_case(case, 256), case.motion.fps)
+    seen = []
+    motion, report = animate(case.mesh, case.rig, tmp_path / "clip.mp4", camera="front", progress=seen.append,
+                             config=SMALL)
+    assert motion.num_frames == 10 and motion.fps == 10
+    assert seen[0] == 0.0 and seen[-1] == 100.0 and all(b >= a for a, b in zip(seen, seen[1:]))
+    assert len(report["iou"]) == 10 and report["timings"]["optimize"] > 0
+    calls = []
+
+    def cancel_after_20_checks():
+        calls.append(time.perf_counter())
+        return len(calls) > 20
+
+    t0 = time.perf_counter()
+    with pytest.raises(Cancelled):
+        animate(case.mesh, case.rig, tmp_path / "clip.mp4", camera="front", should_cancel=cancel_after_20_checks,
+                config=SMALL)
+    assert time.perf_counter() - calls[-1] < 1.0  # stops right at the check that said so
+    assert max(b - a for a, b in zip(calls, calls[1:])) < 1.0  # and checks at least once a second
+    assert time.perf_counter() - t0 < 30
+
+
+def test_auto_camera_picks_and_refines_the_view():
+    case = tube_case(seconds=0.2)
+    V = case.mesh.vertices.astype(np.float32)  # the tube is already centred with longest side 1
+    F = np.asarray(case.mesh.faces)
+    true = from_preset("back", 256, 256)
+    true = replace(true, translation=true.translation + np.array([0.02, -0.01, 0.15]))  # nearer, off-centre
+    with torch.no_grad():
+        uv = true.project(torch.as_tensor(V))[0].numpy()
+    mask = raster.silhouette(uv, F, 256, 256)
+    frame = np.where(mask[..., None], 90, 255).astype(np.uint8).repeat(3, axis=2)
+    name, scores, got = choose_preset(frame, V, F)
+    assert name == "back" and scores["back"] > scores["front"]  # the taper tells the mirror views apart
+    start = silhouette_iou(from_preset(name, 256, 256), V, F, got)
+    cam, info = refine(from_preset(name, 256, 256), V, F, got)
+    assert start < 0.9 and info["iou_after"] > 0.97
+    assert math.isclose(silhouette_iou(cam, V, F, got), info["iou_after"], abs_tol=0.02)
