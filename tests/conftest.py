@@ -23,20 +23,9 @@ def fixtures_dir() -> Path:
     return REPO / "tests" / "fixtures"
 
 
-def _pack_glb(header: dict, binary: bytes = b"") -> bytes:
-    import json
-    import struct
-
-    text = json.dumps(header).encode()
-    text += b" " * (-len(text) % 4)
-    binary += b"\0" * (-len(binary) % 4)
-    chunks = struct.pack("<II", len(text), 0x4E4F534A) + text
-    if binary:
-        chunks += struct.pack("<II", len(binary), 0x004E4942) + binary
-    return b"glTF" + struct.pack("<II", 2, 12 + len(chunks)) + chunks
-
-
 @pytest.fixture(scope="session")
 def pack_glb():
     """``pack_glb(header: dict, binary: bytes) -> bytes``: a GLB container around a glTF JSON and a BIN chunk."""
-    return _pack_glb
+    from tests.helpers_gltf import pack_glb as pack
+
+    return pack

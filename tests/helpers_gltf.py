@@ -2,6 +2,8 @@
 (joint node TRS + inverse bind matrices); load the fixtures."""
 from __future__ import annotations
 
+import json
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -162,3 +164,14 @@ def fish() -> tuple[trimesh.Trimesh, Rig]:
     """The textured fish fixture: (mesh with V = 1146 vertices in OBJ order, Rig with 29 joints)."""
     mesh = load_mesh(FISH / "mesh.obj", keep_vertex_order=True)
     return mesh, read_rignet(FISH / "rig.txt", mesh.vertices)
+
+
+def pack_glb(header: dict, binary: bytes = b"") -> bytes:
+    """A GLB container around a glTF JSON ``header`` and a BIN chunk (padded to 4 bytes as the spec asks)."""
+    text = json.dumps(header).encode()
+    text += b" " * (-len(text) % 4)
+    binary += b"\0" * (-len(binary) % 4)
+    chunks = struct.pack("<II", len(text), 0x4E4F534A) + text
+    if binary:
+        chunks += struct.pack("<II", len(binary), 0x004E4942) + binary
+    return b"glTF" + struct.pack("<II", 2, 12 + len(chunks)) + chunks

@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from tests.helpers_gltf import pack_glb
+
 REPO = Path(__file__).resolve().parents[2]
 FISH_GLB = REPO / "examples" / "fish" / "fish.glb"
 FISH_VIDEO = REPO / "examples" / "fish" / "input.mp4"
@@ -36,16 +38,6 @@ class Item:
     expect: tuple  # acceptable outcomes
     ok_filename: bool = False  # a valid file with a hostile file name: must be accepted, its name sanitised
     run_job: bool = True  # when accepted, also run its rig job (False only to keep the suite short)
-
-
-def pack_glb(header: dict, binary: bytes = b"") -> bytes:
-    text = json.dumps(header).encode()
-    text += b" " * (-len(text) % 4)
-    binary += b"\0" * (-len(binary) % 4)
-    chunks = struct.pack("<II", len(text), 0x4E4F534A) + text
-    if binary:
-        chunks += struct.pack("<II", len(binary), 0x004E4942) + binary
-    return b"glTF" + struct.pack("<II", 2, 12 + len(chunks)) + chunks
 
 
 def triangle_glb(positions=None, indices=None, *, index_count=None, position_count=None, images=None,
