@@ -107,6 +107,8 @@ def score_skeleton(asset: Asset, predictor: SkeletonPredictor) -> dict:
     frame, samples, _ = eval_frame(asset.mesh)
     gt_joints, gt_bones = _processed_bones(np.clip(frame.apply(asset.rig.joints), -0.5, 0.5), asset.rig.parents)
     record = {"name": asset.name, "joints_gt": int(len(gt_joints))}
+    if len(gt_bones) == 0:  # e.g. a one-bone prop rig whose two joints merge: nothing to compare against
+        return dict(record, status="unscorable", time_s=0.0, error="the ground truth has no bone after post-processing")
     # what --plots draws (services.eval.plots), in the evaluation frame; evaluate() pops it from the JSON record
     record["overlay"] = {"gt_joints": gt_joints, "gt_bones": gt_bones, "points": frame.apply(samples[::4])}
     start = time.perf_counter()
@@ -164,10 +166,12 @@ def _rows_to_one(w: np.ndarray) -> np.ndarray:
 
 
 def summarize(records: list[dict], keys: tuple[str, ...]) -> dict:
-    """Means of ``keys`` over the scored records, plus count (all assets), failed, and mean time per asset."""
+    """Means of ``keys`` over the scored records, plus count (all assets), failed (the predictor's fault),
+    unscorable (the ground truth's: reported, not averaged), and mean time per asset."""
     ok = [r for r in records if r["status"] == "ok"]
     summary = {k: (float(np.mean([r[k] for r in ok])) if ok else None) for k in keys}
-    summary.update(count=len(records), failed=len(records) - len(ok),
+    summary.update(count=len(records), failed=sum(r["status"] == "failed" for r in records),
+                   unscorable=sum(r["status"] == "unscorable" for r in records),
                    time_s=float(np.mean([r["time_s"] for r in records])) if records else None)
     if ok and "joint_count_error" in ok[0]:
         summary["joint_count_error"] = float(np.mean([r["joint_count_error"] for r in ok]))
@@ -183,10 +187,10 @@ def format_table(records: list[dict], summary: dict, keys: tuple[str, ...]) -> s
         if r["status"] == "ok":
             lines.append(f"{r['name']:<{width}} " + " ".join(f"{r[c]:>13.4f}" for c in cols))
         else:
-            lines.append(f"{r['name']:<{width}} FAILED {r['error']}")
+            lines.append(f"{r['name']:<{width}} {r['status'].upper()} {r['error']}")
     mean = " ".join(f"{summary[c]:>13.4f}" if summary.get(c) is not None else f"{'-':>13}" for c in cols)
     lines.append(f"{'mean':<{width}} {mean}")
-    lines.append(f"{summary['count']} assets, {summary['failed']} failed")
+    lines.append(f"{summary['count']} assets, {summary['failed']} failed, {summary['unscorable']} unscorable")
     return "\n".join(lines)
 
 

@@ -4,7 +4,7 @@ Shape tokens from :class:`~services.skeleton.shape_encoder.ShapeEncoder` (B, P =
 to the decoder width and used as a **prefix** of a decoder-only causal transformer over the skeleton tokens (method
 notes §2.3). Input embedding of every position:
 
-- prefix: ``cond_proj(shape) + seg[0] + pos[i] + indicator[prefix_indicator]``;
+- prefix: ``cond_proj(LN(shape)) + seg[0] + pos[i] + indicator[prefix_indicator]``;
 - skeleton token t (t = 0 is BOS): ``tok[token] + seg[1] + pos[P + t] + slot[s] (+ indicator[ind] when ind >= 0)``,
   slot ``s`` = token id for BOS/EOS/PAD, else ``3 + (t - 1) mod 4`` (x / y / z / parent).
 
@@ -42,6 +42,9 @@ class SkeletonModelConfig:
     activation: str = "gelu"       # OPT: relu
     vocab_size: int = VOCAB_SIZE
     tokens_per_group: int = TOKENS_PER_JOINT
+    # LayerNorm on the shape tokens before cond_proj (fixes the prefix scale whatever the encoder's output scale);
+    # skeleton-v1 was trained without it, and checkpoints without the key load with False
+    cond_norm: bool = True
 
     @classmethod
     def opt350m(cls) -> "SkeletonModelConfig":
@@ -63,6 +66,7 @@ class SkeletonModelConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "SkeletonModelConfig":
         d = dict(d)
+        d.setdefault("cond_norm", False)  # checkpoints older than the option
         d["encoder"] = ShapeEncoderConfig(**d["encoder"])
         return cls(**d)
 
@@ -121,6 +125,7 @@ class SkeletonModel(nn.Module):
         self.cfg = cfg
         D = cfg.d_model
         self.encoder = ShapeEncoder(cfg.encoder)
+        self.cond_ln = nn.LayerNorm(cfg.encoder.width) if cfg.cond_norm else nn.Identity()
         self.cond_proj = nn.Linear(cfg.encoder.width, D)
         self.tok_emb = nn.Embedding(cfg.vocab_size, D)
         self.pos_emb = nn.Embedding(cfg.max_len, D)
@@ -151,7 +156,7 @@ class SkeletonModel(nn.Module):
         """shape (B, P, De), prefix_indicator (B,) int -> (B, P, D)."""
         P = shape.shape[1]
         pos = torch.arange(P, device=shape.device)
-        return (self.cond_proj(shape) + self.seg_emb.weight[0] + self.pos_emb(pos)
+        return (self.cond_proj(self.cond_ln(shape)) + self.seg_emb.weight[0] + self.pos_emb(pos)
                 + self.indicator[prefix_indicator][:, None])
 
     def embed_tokens(self, tokens: torch.Tensor, indicators: torch.Tensor, start: int = 0) -> torch.Tensor:

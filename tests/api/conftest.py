@@ -22,8 +22,9 @@ f 1 3 2\nf 1 4 3\nf 5 6 7\nf 5 7 8\nf 1 2 6\nf 1 6 5\nf 2 3 7\nf 2 7 6\nf 3 4 8\
 
 
 def make_settings(tmp_path: Path, **limits) -> Settings:
+    # an empty models dir: what a server without checkpoints answers (the repo's models/ ships some)
     return Settings(data_dir=tmp_path / "data", database_url=None, redis_url=None, s3_endpoint_url=None,
-                    limits=Limits(**limits))
+                    models_dir=tmp_path / "models", limits=Limits(**limits))
 
 
 class Harness:

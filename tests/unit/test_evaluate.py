@@ -126,3 +126,14 @@ def test_cli_writes_json_table_and_rescorable_predictions(tmp_path, capsys):
     assert "snake" in capsys.readouterr().out
     saved = read_rignet(preds / "snake_rig.txt")
     assert np.allclose(saved.joints, bbox_diagonal(trimesh.load(data / "snake.obj")).joints, atol=1e-5)
+
+
+def test_ground_truth_without_bones_is_reported_unscorable_not_failed(assets):
+    mesh = assets[0].mesh
+    centre = mesh.bounds.mean(axis=0)
+    degenerate = Rig([centre, centre + 1e-6], [-1, 0], ["a", "b"])  # merges into one joint: no bone left
+    result = evaluate("skeleton", [Asset("prop", mesh, degenerate), assets[0]], bbox_diagonal)
+    s = result["summary"]
+    assert s["count"] == 2 and s["failed"] == 0 and s["unscorable"] == 1
+    assert [r["status"] for r in result["assets"]] == ["unscorable", "ok"]
+    assert s["cd_j2j"] == result["assets"][1]["cd_j2j"]
