@@ -161,6 +161,26 @@ def _data_build(args) -> int:
     return 0
 
 
+def _eval_animation(argv: list[str]) -> int:
+    """`eval animation --data DIR --json OUT`: render each animated skinned GLB's first clip, recover it from the
+    video, and score joint error, silhouette IoU, jitter and time (services.animation.protocol)."""
+    from services.animation.protocol import evaluate_folder
+
+    p = argparse.ArgumentParser(prog="puppeteer3d eval animation", description=_eval_animation.__doc__)
+    p.add_argument("--data", required=True, help="folder searched recursively for animated skinned .glb files")
+    p.add_argument("--json", help="write {summary, assets} here")
+    p.add_argument("--background", default="white", choices=["white", "noise"])
+    p.add_argument("--seconds", type=float, default=5.0)
+    args = p.parse_args(argv)
+    result = evaluate_folder(args.data, background=args.background, seconds=args.seconds,
+                             on_asset=lambda r: print(json.dumps({k: v for k, v in r.items()
+                                                                  if not isinstance(v, (list, dict))}), flush=True))
+    print(json.dumps(result["summary"], indent=2))
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2, default=str))
+    return 0
+
+
 def _demo(args) -> int:
     from api.demo import run_demo
 
@@ -238,6 +258,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     argv = sys.argv[1:] if argv is None else argv
+    if argv[:2] == ["eval", "animation"]:
+        return _eval_animation(argv[2:])
     if argv[:1] == ["eval"]:
         from services.eval.evaluate import main as eval_main
 

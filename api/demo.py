@@ -1,5 +1,5 @@
-"""`puppeteer3d demo`: start the service (API + queue + workers), rig the bundled example through the HTTP API,
-download and validate the outputs, and print where they are."""
+"""`puppeteer3d demo`: start the service (API + queue + workers), rig the bundled example and animate it from its
+video through the HTTP API (a `pipeline` job), download and validate the outputs, and print where they are."""
 from __future__ import annotations
 
 import hashlib
@@ -15,6 +15,7 @@ import httpx
 
 REPO = Path(__file__).resolve().parent.parent
 EXAMPLE_MESH = REPO / "examples" / "fish" / "fish.glb"
+EXAMPLE_VIDEO = REPO / "examples" / "fish" / "input.mp4"
 
 
 def _free_port() -> int:
@@ -76,12 +77,16 @@ def run_demo(out_dir: Path) -> int:
     try:
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60) as client:
             wait_ready(client, proc)
-            with open(EXAMPLE_MESH, "rb") as f:
-                upload = client.post("/v1/uploads", files={"file": (EXAMPLE_MESH.name, f)}).raise_for_status().json()
-            print(f"uploaded {EXAMPLE_MESH.name}: {upload['id']} ({upload['metadata']['vertices']} vertices)")
-            job = client.post("/v1/jobs", json={"type": "rig", "inputs": {"mesh": upload["id"]}},
-                              headers={"Idempotency-Key": f"demo-{upload['sha256'][:16]}"}).raise_for_status().json()
-            print(f"rig job {job['id']} accepted")
+            uploads = {}
+            for name, path in (("mesh", EXAMPLE_MESH), ("video", EXAMPLE_VIDEO)):
+                with open(path, "rb") as f:
+                    uploads[name] = client.post("/v1/uploads", files={"file": (path.name, f)}).raise_for_status().json()
+                print(f"uploaded {path.name}: {uploads[name]['id']} ({uploads[name]['kind']})")
+            # pipeline = rig (skeleton, skin) then animate from the video
+            key = f"demo-{uploads['mesh']['sha256'][:12]}-{uploads['video']['sha256'][:12]}"
+            job = client.post("/v1/jobs", json={"type": "pipeline", "inputs": {k: u["id"] for k, u in uploads.items()}},
+                              headers={"Idempotency-Key": key}).raise_for_status().json()
+            print(f"pipeline job {job['id']} accepted")
             job = poll(client, job["id"])
             if job["status"] != "succeeded":
                 print(f"the job {job['status']}: {job['error']}", file=sys.stderr)

@@ -71,9 +71,9 @@ def main() -> None:
             results.append(run_case(case_from_glb(QUATERNIUS / asset, camera=camera, background=background)))
             print(_row(results[-1]), flush=True)
     if results:
-        print(f"SUMMARY synthetic ({len(results)} clips): joint_err={np.mean([r['joint_error_pct'] for r in results]):.2f}%"
-              f"  IoU={np.mean([r['iou'] for r in results]):.3f}  jitter={np.mean([r['jitter_ratio'] for r in results]):.2f}"
-              f"  seconds/clip={np.mean([r['seconds'] for r in results]):.1f}")
+        mean = {k: np.mean([r[k] for r in results]) for k in ("joint_error_pct", "iou", "jitter_ratio", "seconds")}
+        print(f"SUMMARY synthetic ({len(results)} clips): joint_err={mean['joint_error_pct']:.2f}%  "
+              f"IoU={mean['iou']:.3f}  jitter={mean['jitter_ratio']:.2f}  seconds/clip={mean['seconds']:.1f}")
     timing = None
     if not args.skip_timing and keep(TIMING[0]):
         timing = run_case(case_from_glb(QUATERNIUS / TIMING[0], camera=TIMING[1], background=TIMING[2]))

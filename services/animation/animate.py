@@ -33,10 +33,12 @@ __all__ = ["AnimateConfig", "Cancelled", "animate"]
 class AnimateConfig:
     """``work_side``: long side of the frames the evidence is computed on; ``samples``: silhouette samples;
     ``influences``: skin weights kept per point (top-k); ``track_source_rate``: track points through every frame
-    of the video, not only those kept at ``fps``."""
+    of the video, not only those kept at ``fps``; ``threads``: torch threads while fitting (the fit is many small
+    tensor operations: on 2 busy cores, 2 threads made it 13x slower than 1)."""
 
     work_side: int = 512
     track_source_rate: bool = True
+    threads: int = 1
     samples: int = 2400
     influences: int = 4
     observe: ObserveConfig = field(default_factory=ObserveConfig)
@@ -55,6 +57,16 @@ def animate(mesh, rig: Rig, video_path, *, camera: str = "auto", fps: float = 10
     when ``should_cancel()`` returns True the call raises :class:`Cancelled` (checked at least once per
     optimiser iteration and per video frame). Returns (motion at ``fps`` in the mesh's frame, report).
     """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(config.threads)
+    try:
+        return _animate(mesh, rig, video_path, camera, fps, max_seconds, progress, should_cancel, config)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _animate(mesh, rig: Rig, video_path, camera: str, fps: float, max_seconds: float, progress, should_cancel,
+             config: AnimateConfig) -> tuple[Motion, dict]:
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
 
@@ -94,8 +106,9 @@ def animate(mesh, rig: Rig, video_path, *, camera: str = "auto", fps: float = 10
 
     camera_report: dict = {"mode": camera}
     if camera == "auto":
-        name, scores, mask0 = choose_preset(frames[0], V, faces, config.observe.mask_method)
-        cam, refined = refine(from_preset(name, W, H), V, faces, mask0)
+        name, scores, mask0 = choose_preset(frames[0], V, faces, config.observe.mask_method,
+                                            on_step=lambda: tick(3.0))
+        cam, refined = refine(from_preset(name, W, H), V, faces, mask0, on_step=lambda: tick(4.0))
         camera_report.update(preset=name, preset_iou=scores, refine=refined)
     else:
         cam = from_preset(camera, W, H)
@@ -109,7 +122,8 @@ def animate(mesh, rig: Rig, video_path, *, camera: str = "auto", fps: float = 10
     k = min(config.influences, max_influences(weights))
     obs, track_points, evidence = observe(frames, V, faces, weights, joints, cam, config.observe, k,
                                           tick=lambda f: tick(5.0 + 10.0 * f), source=clip.source_frames,
-                                          source_index=clip.source_index)
+                                          source_index=clip.source_index,
+                                          with_flow=config.optimize.weights.flow > 0)
     t0 = lap("evidence", t0)
 
     rng = np.random.default_rng(config.optimize.seed)

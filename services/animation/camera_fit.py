@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -16,14 +17,14 @@ from services.animation.masks import border_is_white, grabcut_masks, white_backg
 from services.assets.cameras import PRESETS
 
 
-def choose_preset(frame: np.ndarray, vertices: np.ndarray, faces: np.ndarray, method: str = "auto"
-                  ) -> tuple[str, dict[str, float], np.ndarray]:
+def choose_preset(frame: np.ndarray, vertices: np.ndarray, faces: np.ndarray, method: str = "auto",
+                  on_step: Callable[[], None] | None = None) -> tuple[str, dict[str, float], np.ndarray]:
     """The preset whose silhouette of the rest mesh (V, 3), (F, 3) overlaps the first frame's mask the most.
 
     The mask is the white rule on a white border (``method`` "auto" or "white"), else GrabCut seeded by each
     preset's silhouette. Returns (name, {preset: IoU}, the chosen preset's mask (H, W) bool). Mirror-image views
     (front/back) of a symmetric object tie on silhouettes; the first of equal scores wins, in
-    :data:`services.assets.cameras.PRESETS` order.
+    :data:`services.assets.cameras.PRESETS` order. ``on_step()`` is called after each preset.
     """
     H, W = frame.shape[:2]
     white = method == "white" or (method == "auto" and border_is_white(frame))
@@ -38,17 +39,21 @@ def choose_preset(frame: np.ndarray, vertices: np.ndarray, faces: np.ndarray, me
                 uv, _ = cam.project(torch.as_tensor(vertices, dtype=torch.float32))
             masks[name] = grabcut_masks(frame[None], raster.silhouette(uv.numpy(), faces, W, H))[0]
         scores[name] = silhouette_iou(cam, vertices, faces, masks[name])
+        if on_step is not None:
+            on_step()
     best = max(scores, key=scores.get)
     return best, scores, masks[best]
 
 
 def refine(camera: Camera, vertices: np.ndarray, faces: np.ndarray, mask: np.ndarray, *, side: int = 256,
-           steps=(0.02, 0.02, 0.08, 0.03), min_step: float = 1 / 16, max_evals: int = 120) -> tuple[Camera, dict]:
+           steps=(0.02, 0.02, 0.08, 0.03), min_step: float = 1 / 16, max_evals: int = 120,
+           on_step: Callable[[], None] | None = None) -> tuple[Camera, dict]:
     """Move the camera (x, y offset and distance along its axes) and scale its focal length to maximise the IoU
     of the rest mesh's silhouette (vertices (V, 3), faces (F, 3)) with the frame-0 ``mask`` (H, W) bool.
 
     A compass search on the hard IoU at ``side`` pixels: try each parameter up and down by its step, keep any
-    improvement, halve all steps when none helps, down to ``min_step`` of the first steps. Returns (camera, info).
+    improvement, halve all steps when none helps, down to ``min_step`` of the first steps. ``on_step()`` is called
+    after each evaluation. Returns (camera, info).
     """
     scale = side / max(camera.width, camera.height)
     size = (max(1, round(camera.width * scale)), max(1, round(camera.height * scale)))
@@ -69,6 +74,8 @@ def refine(camera: Camera, vertices: np.ndarray, faces: np.ndarray, mask: np.nda
                 q[i] += sign * step[i]
                 score = silhouette_iou(make(q), vertices, faces, small_mask)
                 evals += 1
+                if on_step is not None:
+                    on_step()
                 if score > best:
                     p, best, improved = q, score, True
                     break

@@ -56,7 +56,8 @@ def max_influences(weights: np.ndarray, tol: float = 1e-6) -> int:
     return int((weights > tol).sum(axis=1).max())
 
 
-def sample_faces(vertices: np.ndarray, faces: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def sample_faces(vertices: np.ndarray, faces: np.ndarray, n: int,
+                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """Area-weighted uniform samples on the surface: (face (n,) int64, bary (n, 3) float64)."""
     tri = vertices[faces]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)

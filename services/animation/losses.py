@@ -15,10 +15,12 @@ def charbonnier(residual: torch.Tensor, eps: float) -> torch.Tensor:
     return (residual.pow(2).sum(-1) + eps * eps).sqrt() - eps
 
 
-def track_term(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, eps: float = 1.0) -> torch.Tensor:
-    """pred, target (T, N, 2) pixels; valid (T, N) bool -> () mean Charbonnier distance over valid entries."""
-    w = valid.to(pred.dtype)
-    return (charbonnier(pred - target, eps) * w).sum() / w.sum().clamp_min(1.0)
+def track_term(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, weight: torch.Tensor | None = None,
+               eps: float = 1.0) -> torch.Tensor:
+    """pred, target (T, N, 2) pixels; valid (T, N) bool; weight (N,) or None -> () weighted mean Charbonnier
+    distance over the valid entries."""
+    w = valid.to(pred.dtype) if weight is None else valid.to(pred.dtype) * weight
+    return (charbonnier(pred - target, eps) * w).sum() / w.sum().clamp_min(1e-6)
 
 
 def flow_term(pred: torch.Tensor, flow: torch.Tensor, visible: torch.Tensor, eps: float = 1.0) -> torch.Tensor:
@@ -32,7 +34,7 @@ def flow_term(pred: torch.Tensor, flow: torch.Tensor, visible: torch.Tensor, eps
     grid = torch.stack([p[..., 0] * (2.0 / (W - 1)) - 1.0, p[..., 1] * (2.0 / (H - 1)) - 1.0], dim=-1)
     measured = F.grid_sample(flow, grid.unsqueeze(1), mode="bilinear", padding_mode="border", align_corners=True)
     measured = measured[:, :, 0].transpose(1, 2)  # (T-1, N, 2)
-    return track_term(pred[1:] - p, measured, visible, eps)
+    return track_term(pred[1:] - p, measured, visible, eps=eps)
 
 
 def quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

@@ -104,7 +104,8 @@ def camera_is_static(frames: np.ndarray, width: int = 8, tolerance: float = 6.0)
 
 
 def static_masks(frames: np.ndarray, seed: np.ndarray, backward_flow: np.ndarray | None = None, *,
-                 margin: float = 0.02, iterations: int = 1) -> np.ndarray:
+                 margin: float = 0.02, iterations: int = 1,
+                 on_frame: Callable[[int], None] | None = None) -> np.ndarray:
     """Background subtraction against the first frame, with GrabCut where the background is unknown.
 
     frames (T, H, W, 3) uint8 RGB; seed (H, W) bool rendered silhouette for frame 0; backward_flow (T-1, H, W, 2)
@@ -113,7 +114,7 @@ def static_masks(frames: np.ndarray, seed: np.ndarray, backward_flow: np.ndarray
     inside that hole GrabCut decides, on a crop around it, from a trimap: sure background and foreground where
     the difference decides outside the hole, and inside it the previous mask carried forward by flow as the
     probable side. A second pass decides by difference, on frames after the first, the hole pixels that at least
-    a fifth of the frames showed uncovered.
+    a fifth of the frames showed uncovered. ``on_frame(t)`` is called after each frame of the first pass.
     Returns (T, H, W) bool.
     """
     T, H, W = frames.shape[:3]
@@ -142,6 +143,8 @@ def static_masks(frames: np.ndarray, seed: np.ndarray, backward_flow: np.ndarray
                         bgd, fgd, iterations, cv2.GC_INIT_WITH_MASK)
             gc[y0:y1, x0:x1] = crop
         out[t] = _clean((gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD))
+        if on_frame is not None:
+            on_frame(t)
     # Second pass: where the object moved away at some frame, that frame showed the background behind it: average
     # those views into a background plate for the hole, and decide those pixels by difference as well.
     clear = np.stack([cv2.dilate(m.astype(np.uint8), k, iterations=2) == 0 for m in out]) & hole
@@ -168,7 +171,7 @@ def foreground_masks(frames: np.ndarray, seed: np.ndarray, *, method: str = "aut
     if method == "auto":
         method = choose_method(frames)
     if method == "static":
-        return static_masks(frames, seed, backward_flow), method
+        return static_masks(frames, seed, backward_flow, on_frame=on_frame), method
     if method == "white":
         return np.stack([_drop_specks(m) for m in white_background(frames)]), method
     if method == "grabcut":

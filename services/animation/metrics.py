@@ -16,9 +16,10 @@ def iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.where(union > 0, inter / np.maximum(union, 1), 1.0)
 
 
-def jitter_ratio(pred: np.ndarray, gt: np.ndarray) -> float:
-    """pred, gt (T, J, 3) -> mean |second difference| of pred over that of gt (1 = as smooth as the truth)."""
-    return float(_acceleration(pred) / max(_acceleration(gt), 1e-12))
+def jitter_ratio(pred: np.ndarray, gt: np.ndarray, floor: float = 0.0) -> float:
+    """pred, gt (T, J, 3) -> mean |second difference| of pred over that of gt (1 = as smooth as the truth);
+    ``floor`` is added to both, so that a still truth does not make any noise infinite."""
+    return float((_acceleration(pred) + floor) / max(_acceleration(gt) + floor, 1e-12))
 
 
 def _acceleration(x: np.ndarray) -> float:

@@ -31,18 +31,20 @@ class ObserveConfig:
     min_texture: float = 1e-3        # Shi-Tomasi score below which a vertex is not tracked
     fb_threshold: float = 1.0        # pixels at 512 on the long side
     inset: float = 3.0               # pixels at 512: tracks stop this close to the mask's edge
-    flow_side: int = 256             # long side of the dense forward flow for the flow term; 0: no flow
+    flow_side: int = 256             # long side of the dense forward flow for the flow term
     seed: int = 0
 
 
 def observe(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, weights: np.ndarray, joints: np.ndarray,
             camera: Camera, config: ObserveConfig = ObserveConfig(), k: int = 4,
             tick: Callable[[float], None] | None = None, source: np.ndarray | None = None,
-            source_index: np.ndarray | None = None) -> tuple[Observations, SurfacePoints, dict]:
+            source_index: np.ndarray | None = None, with_flow: bool = False
+            ) -> tuple[Observations, SurfacePoints, dict]:
     """frames (T, H, W, 3) uint8 RGB at the camera's resolution; mesh and rig in the camera's world frame;
     ``tick(fraction done)`` is called after every frame of each per-frame step. With ``source`` (S, H, W, 3), the
     video at its own rate, and ``source_index`` (T,) the source frame of each frame, points are tracked through
-    every source frame (smaller steps for LK) and sampled at the frames.
+    every source frame (smaller steps for LK) and sampled at the frames. ``with_flow``: also compute the dense
+    forward flow (at ``config.flow_side``) for the optimiser's flow term.
 
     Returns (observations, the tracked surface points, info with the mask method and track counts).
     """
@@ -54,10 +56,14 @@ def observe(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, weights
     seed = raster.silhouette(uv, faces, W, H)
 
     method = choose_method(frames) if config.mask_method == "auto" else config.mask_method
-    back = flow_mod.dense_flow(frames, backward=True) if method != "white" else None
-    share = 0.6 if method == "grabcut" else 0.0  # of the per-frame work
+    share = 0.0 if method == "white" else 0.6  # of the per-frame work, for the progress ticks
+
+    def at(lo: float, hi: float, n: int):  # tick from lo to hi over n per-frame callbacks
+        return None if tick is None else lambda t: tick(lo + (hi - lo) * (t + 1) / n)
+
+    back = flow_mod.dense_flow(frames, backward=True, on_frame=at(0, 0.2 * share, T - 1)) if share else None
     masks, method = foreground_masks(frames, seed, method=method, backward_flow=back,
-                                     on_frame=None if tick is None else lambda t: tick(share * (t + 1) / T))
+                                     on_frame=at(0.2 * share, share, T))
 
     px = max(W, H) / 512.0
     vis = visibility.visible_vertices(camera, vertices, faces)
@@ -86,17 +92,16 @@ def observe(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, weights
                 video_masks[s] = masks[i]
     S = len(video)
     trk, valid = tracks.track(video, start.numpy(), video_masks, fb_threshold=config.fb_threshold * px,
-                              inset=config.inset * px,
-                              on_frame=None if tick is None else lambda t: tick(share + (1 - share) * t / (S - 1)))
+                              inset=config.inset * px, on_frame=at(share, 1.0, S - 1))
     if source is not None:
         trk, valid = trk[source_index], valid[source_index]
     tw = np.concatenate([np.ones(len(chosen)), np.full(len(anchored), config.joint_track_weight)]).astype(np.float32)
     flow = None
-    if config.flow_side > 0:
+    if with_flow:
         scale = config.flow_side / max(W, H)
         size = (max(1, round(W * scale)), max(1, round(H * scale)))
         small = np.stack([cv2.resize(f, size, interpolation=cv2.INTER_AREA) for f in frames])
-        flow = flow_mod.dense_flow(small)
+        flow = flow_mod.dense_flow(small, on_frame=at(1.0, 1.0, T - 1))
     obs = Observations(camera, trk, valid, tw, masks, flow)
     info = {"mask_method": method, "vertex_tracks": int(len(chosen)), "joint_tracks": int(len(anchored)),
             "tracks_alive_at_end": float(valid[-1].mean()) if len(valid[-1]) else 0.0}

@@ -3,12 +3,14 @@
 Unknowns are frames 1..T-1 (frame 0 is the rest pose): local quaternions (T-1, J, 4) for every joint (the root's is
 the root rotation, about the root joint) and the root translation (T-1, 3). Every iteration poses all frames at
 once (FK from :mod:`services.rig.kinematics`, top-k skinning of surface samples from :mod:`.deform`), projects them
-and sums: point tracks (vertices and joint anchors), the two-way silhouette chamfer, optical flow, and the paper's
-temporal priors. The schedule follows the paper (AdamW, linear warm-up then linear decay, gradient clipping at 1,
+and sums: point tracks (vertices and joint anchors), the two-way silhouette chamfer, optionally optical flow at
+the points the current estimate shows (off by default: it did not help on the benchmark), and the paper's temporal
+priors. The schedule follows the paper (AdamW, linear warm-up then linear decay, gradient clipping at 1,
 best-state reset) and adds coarse-to-fine stages: few samples on small masks first, then more on larger ones.
 
 Image-space terms are in pixels of a ``reference`` resolution (256 on the long side), whatever resolution each
-term is computed at, so the weights do not depend on resolutions.
+term is computed at, so fixed weights replace the paper's calibration at iteration 0 (which divides by the RGB
+term's value; there is no RGB term here).
 """
 from __future__ import annotations
 
@@ -47,10 +49,12 @@ class Stage:
 
 @dataclass(frozen=True)
 class Weights:
+    """Weights of the loss terms; image terms are in reference pixels, rotations in radians^2."""
+
     track: float = 1.0
     outside: float = 1.0
     coverage: float = 1.0
-    flow: float = 0.5
+    flow: float = 0.0        # off: on the benchmark clips DIS flow made the joints worse at 0.5 and at 0.1
     smooth: float = 0.2      # lambda_s, on rotation smoothness + 10 x acceleration
     coherence: float = 10.0  # lambda_c
     root: float = 1.0        # lambda_r, on root translation (normalised units) and root rotation smoothness
@@ -58,6 +62,10 @@ class Weights:
 
 @dataclass(frozen=True)
 class Config:
+    """The schedule: coarse-to-fine ``stages``, each with its own AdamW (``warmup`` steps from ``min_lr`` to the
+    stage's lr, then linear decay to ``min_lr``), gradient clipping at ``clip``, and the paper's reset to the best
+    state when the loss exceeds ``blowup`` times the best or has not improved for ``patience`` steps."""
+
     stages: tuple[Stage, ...] = (Stage(64, 1200, 80, 3e-2), Stage(128, 2400, 60, 1e-2))
     weights: Weights = field(default_factory=Weights)
     warmup: int = 10
@@ -67,7 +75,7 @@ class Config:
     blowup: float = 2.0
     translation_lr_scale: float = 1.0
     coverage_refresh: int = 4  # iterations between re-assignments of uncovered mask-edge pixels to samples
-    depth_tolerance: float = 0.02  # depth slack of the flow term's visibility test (longest side of the mesh: 1)
+    depth_tolerance: float = 0.1  # depth slack of the flow term's visibility test (longest side of the mesh: 1)
     seed: int = 0
 
 
@@ -154,7 +162,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
             uv_t, _ = cam.project(skin(track_points, R, t))
             uv_t = uv_t * track_scale
             terms = {
-                "track": _weighted_track(uv_t, tracks, valid, tw),
+                "track": losses.track_term(uv_t, tracks, valid, tw),
                 "outside": outside_term(uv_s, target, density) * sil_scale,
                 "coverage": coverage_term(uv_s, pairs, radius) * sil_scale,
                 "rotation": losses.rotation_smoothness(qf[:, 1:]) + 10.0 * losses.rotation_acceleration(qf[:, 1:]),
@@ -220,12 +228,6 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
     report = {"seconds": time.perf_counter() - t0, "iterations": total_iters, "stages": stages_report,
               "curves": curves}
     return qf.numpy(), tf.numpy(), report
-
-
-def _weighted_track(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-    """pred, target (T, N, 2); valid (T, N); weight (N,) -> () weighted mean Charbonnier distance."""
-    w = valid.to(pred.dtype) * weight
-    return (losses.charbonnier(pred - target, 1.0) * w).sum() / w.sum().clamp_min(1e-6)
 
 
 def _mask_target(masks: np.ndarray, cam: Camera, side: int) -> MaskTarget:

@@ -1,6 +1,8 @@
 """The preview MP4: the input video and our render of the fitted motion side by side, at the motion's rate."""
 from __future__ import annotations
 
+from typing import Callable
+
 import cv2
 import numpy as np
 
@@ -32,10 +34,10 @@ def side_by_side(left: np.ndarray, right: np.ndarray) -> np.ndarray:
 
 
 def write_preview(path, mesh, rig: Rig, motion: Motion, video_path, report_camera: dict, *,
-                  max_seconds: float = 5.0, side: int = 512) -> dict:
+                  max_seconds: float = 5.0, side: int = 512, on_frame: Callable[[int], None] | None = None) -> dict:
     """Render ``motion`` of the mesh (its own frame, as ``animate`` takes it) with the camera from the animate
-    report and write it beside the video, resampled to the motion's rate, as an H.264 MP4 at ``path``.
-    Returns {"frames", "width", "height"}."""
+    report and write it beside the video, resampled to the motion's rate, as an H.264 MP4 at ``path``;
+    ``on_frame(t)`` is called after each rendered frame. Returns {"frames", "width", "height"}."""
     clip = read_clip(video_path, fps=motion.fps, max_seconds=max_seconds, max_side=side)
     T = min(clip.num_frames, motion.num_frames)
     H, W = clip.frames.shape[1:3]
@@ -45,7 +47,7 @@ def write_preview(path, mesh, rig: Rig, motion: Motion, video_path, report_camer
                          motion.root_translation[:T] * shift.scale)
     normalised = mesh.copy()
     normalised.vertices = V
-    ours, _ = render_frames(normalised, posed, camera_of(report_camera, W, H))
+    ours, _ = render_frames(normalised, posed, camera_of(report_camera, W, H), on_frame)
     both = side_by_side(clip.frames[:T], ours)
     write_video(path, both, motion.fps)
     return {"frames": int(T), "width": int(both.shape[2]), "height": int(both.shape[1])}

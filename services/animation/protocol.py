@@ -3,10 +3,11 @@ the rig and that video with :func:`services.animation.animate.animate`, and meas
 
 Figures: mean joint position error in percent of the rest mesh's bounding-box diagonal, mean silhouette IoU of the
 recovered against the true motion (both drawn by :mod:`.raster` at the working size), jitter (mean joint
-acceleration over the truth's) and wall time. The video starts at the rest pose, as a generated video starts from
-the rendered first frame: the clip is eased in from rest over ``ease`` seconds, and played forward then backward
-when it is shorter than the length asked for. Videos are rendered at ``video_fps`` (30, like generated videos)
-and recovered at ``fps`` (10); the truth is compared at the recovered frames' times.
+acceleration over the truth's, both plus 0.1 % of the diagonal per frame^2) and wall time. The video starts at the
+rest pose, as a generated video starts from the rendered first frame: the clip is eased in from rest over ``ease``
+seconds, and played forward then backward when it is shorter than the length asked for. Videos are rendered at
+``video_fps`` (30, like generated videos) and recovered at ``fps`` (10); the truth is compared at the recovered
+frames' times.
 """
 from __future__ import annotations
 
@@ -139,10 +140,37 @@ def run_case(case: Case, *, size: int = 512, config: AnimateConfig = AnimateConf
         "case": case.name, "camera": case.camera, "background": case.background, "frames": T,
         "vertices": len(case.mesh.vertices), "joints": case.rig.num_joints,
         "joint_error_pct": joint_error_pct(rec, gt, diagonal), "iou": float(per_frame.mean()),
-        "iou_min": float(per_frame.min()), "jitter_ratio": jitter_ratio(rec, gt), "seconds": seconds,
+        "iou_min": float(per_frame.min()), "jitter_ratio": jitter_ratio(rec, gt, 1e-3 * diagonal), "seconds": seconds,
         "iou_video_masks": report["iou_mean"], "track_error_px": report["track_error_mean_px"],
         "mask_method": report["evidence"]["mask_method"], "timings": report["timings"],
     }
+
+
+def evaluate_folder(folder, *, cameras=("front_right", "left", "front_left", "right"), background: str = "white",
+                    seconds: float = 5.0, size: int = 512, config: AnimateConfig = AnimateConfig(),
+                    on_asset=None) -> dict:
+    """The protocol on every animated skinned GLB under ``folder`` (sorted paths; the i-th asset is seen by
+    ``cameras[i % len(cameras)]``). Files without a skin or an animation are listed as skipped.
+
+    Returns {"summary": {"iou", "joint_error_pct", "jitter_ratio", "seconds_per_clip", "count"}, "assets": [...]}
+    (the schema of ``puppeteer3d eval animation``); ``on_asset(result)`` is called after each asset.
+    """
+    assets = []
+    for i, path in enumerate(sorted(Path(folder).rglob("*.glb"))):
+        try:
+            case = case_from_glb(path, camera=cameras[i % len(cameras)], background=background, seconds=seconds)
+        except ValueError as e:  # AssetError included: unreadable, unskinned or unanimated
+            assets.append({"path": str(path), "skipped": str(e)})
+            continue
+        result = {"path": str(path), **run_case(case, size=size, config=config)}
+        assets.append(result)
+        if on_asset is not None:
+            on_asset(result)
+    done = [a for a in assets if "skipped" not in a]
+    summary = {name: float(np.mean([a[key] for a in done])) if done else None
+               for name, key in (("iou", "iou"), ("joint_error_pct", "joint_error_pct"),
+                                 ("jitter_ratio", "jitter_ratio"), ("seconds_per_clip", "seconds"))}
+    return {"summary": {**summary, "count": len(done)}, "assets": assets}
 
 
 def _joints(rig: Rig, motion: Motion, T: int) -> np.ndarray:

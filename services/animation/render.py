@@ -5,6 +5,8 @@ first-frame renders a user gives a video generator.
 """
 from __future__ import annotations
 
+from typing import Callable
+
 import numpy as np
 import trimesh
 
@@ -20,8 +22,10 @@ def preset_of(camera: Camera) -> presets.Camera:
     return presets.Camera(camera.name or "camera", tuple(c), tuple(c + forward), tuple(-down), camera.fov)
 
 
-def render_frames(mesh: trimesh.Trimesh, posed: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
-    """mesh: faces and visuals (vertices are replaced); posed (T, V, 3) vertices in the camera's world frame.
+def render_frames(mesh: trimesh.Trimesh, posed: np.ndarray, camera: Camera,
+                  on_frame: Callable[[int], None] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """mesh: faces and visuals (vertices are replaced); posed (T, V, 3) vertices in the camera's world frame;
+    ``on_frame(t)`` is called after each frame.
 
     Returns (frames (T, H, W, 3) uint8 RGB on white, silhouettes (T, H, W) bool).
     """
@@ -30,7 +34,7 @@ def render_frames(mesh: trimesh.Trimesh, posed: np.ndarray, camera: Camera) -> t
     renderer = preview.pyrender.OffscreenRenderer(W, H)
     frames, sils = [], []
     try:
-        for X in posed:
+        for i, X in enumerate(posed):
             m = mesh.copy()
             m.vertices = np.asarray(X, dtype=np.float64)
             pm = preview.pyrender.Mesh.from_trimesh(m, smooth=True)
@@ -39,6 +43,8 @@ def render_frames(mesh: trimesh.Trimesh, posed: np.ndarray, camera: Camera) -> t
             color, depth = preview._render(renderer, [pm], cam, W, H)
             frames.append(color)
             sils.append(depth > 0)
+            if on_frame is not None:
+                on_frame(i)
     finally:
         renderer.delete()
     return np.stack(frames), np.stack(sils)

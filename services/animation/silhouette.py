@@ -5,14 +5,15 @@
   signed distance) plus a little of their distance outside, which pulls far-off parts in.
 * coverage: every foreground pixel along the mask's edge should have a projected sample near it; an uncovered
   pixel pulls its nearest sample (k-d tree) with a cost equal to their distance beyond ``radius`` pixels, the
-  expected gap between neighbouring samples. Only the edge band counts: inside the mask, gaps between samples are noise, not evidence (counting
-  all foreground pixels made the recovered joints twice as far off on synthetic clips).
+  expected gap between neighbouring samples. Only the edge band counts: inside the mask, gaps between samples
+  are noise, not evidence (counting all foreground pixels made the recovered joints twice as far off on
+  synthetic clips).
 
 Both are per unit of mask perimeter, in pixels of the working resolution: an offset of d pixels along the
 whole edge costs about d either way (a plain mean distance over the samples made the outside term several times
-weaker, and the fit grew past the mask). The
-distances and foreground points come from the full-resolution masks, so a coarse working resolution does not
-quantise the boundary to its pixels.
+weaker, and the fit grew past the mask). The distances and foreground points come from the full-resolution masks,
+so a coarse working resolution does not quantise the boundary to its pixels. A frame with an empty mask adds
+nothing.
 """
 from __future__ import annotations
 
@@ -58,6 +59,8 @@ class MaskTarget:
             outside = cv2.distanceTransform(1 - u8, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
             inside = cv2.distanceTransform(u8, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
             sdf = np.where(m, 0.5 - inside, outside - 0.5)  # the boundary runs half a pixel from the centres
+            if not m.any():
+                sdf = np.zeros_like(sdf)
             sdfs.append(cv2.resize(sdf, (width, height), interpolation=cv2.INTER_AREA) * (0.5 * (sx + sy)))
             y, x = np.nonzero(m & (inside < band / (0.5 * (sx + sy))))
             area.append(float(m.sum()) * sx * sy)
@@ -130,7 +133,8 @@ def coverage_pairs(uv: torch.Tensor, target: MaskTarget, radius: float) -> Cover
         nearest.append(idx[far])
     count = max(sum(len(fg) for fg in target.fg), 1)
     if not frames:
-        return CoveragePairs(torch.zeros(0, dtype=torch.long), torch.zeros(0, 2), torch.zeros(0, dtype=torch.long), count)
+        none = torch.zeros(0, dtype=torch.long)
+        return CoveragePairs(none, torch.zeros(0, 2), none, count)
     return CoveragePairs(torch.as_tensor(np.concatenate(frames)), torch.cat(pixels),
                          torch.as_tensor(np.concatenate(nearest)), count)
 

@@ -16,7 +16,8 @@ from services.rig.motion import Motion
 from services.rig.rig import Rig
 
 
-def tube(bones: int = 3, rings: int = 48, segments: int = 24, radius: float = 0.09) -> tuple[np.ndarray, np.ndarray, Rig]:
+def tube(bones: int = 3, rings: int = 48, segments: int = 24,
+         radius: float = 0.09) -> tuple[np.ndarray, np.ndarray, Rig]:
     """A tapering tube along x, length 1, with an elliptic section, skinned to a chain of ``bones`` bones.
 
     Returns (vertices (V, 3), faces (F, 3), rig with bones + 1 joints, the last a leaf at the tip).

@@ -21,7 +21,8 @@ def track(frames: np.ndarray, start: np.ndarray, masks=None, *, fb_threshold: fl
           window: int = 21, levels: int = 3, inset: float = 3.0, max_residual: float = 12.0,
           on_frame: Callable[[int], None] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """frames (T, H, W, 3) uint8 RGB; start (N, 2) pixel positions in frame 0; masks: None, or T entries each an
-    (H, W) bool mask or None (no mask test on that frame); ``on_frame(t)`` is called after frame t is tracked.
+    (H, W) bool mask or None (no mask test on that frame); ``on_frame(t)`` is called after each step t (frame t
+    to t + 1).
 
     Returns (tracks (T, N, 2) float32, valid (T, N) bool). Invalid entries hold the last valid position.
     """
@@ -37,20 +38,19 @@ def track(frames: np.ndarray, start: np.ndarray, masks=None, *, fb_threshold: fl
     for t in range(T - 1):
         tracks[t + 1] = tracks[t]
         idx = np.nonzero(valid[t])[0]
-        if len(idx) == 0:
-            continue
-        p0 = tracks[t, idx].reshape(-1, 1, 2)
-        p1, st1, res = cv2.calcOpticalFlowPyrLK(gray[t], gray[t + 1], p0, None, **params)
-        pb, st2, _ = cv2.calcOpticalFlowPyrLK(gray[t + 1], gray[t], p1, None, **params)
-        p1, pb = p1.reshape(-1, 2), pb.reshape(-1, 2)
-        ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm(pb - p0.reshape(-1, 2), axis=1) < fb_threshold)
-        ok &= _inside(p1, W, H) & (res.ravel() <= max_residual)
-        if depth[t + 1] is not None:
-            ok &= value_at(depth[t + 1], p1) >= inset
-        tracks[t + 1, idx[ok]] = p1[ok]
-        valid[t + 1, idx[ok]] = True
+        if len(idx):
+            p0 = tracks[t, idx].reshape(-1, 1, 2)
+            p1, st1, res = cv2.calcOpticalFlowPyrLK(gray[t], gray[t + 1], p0, None, **params)
+            pb, st2, _ = cv2.calcOpticalFlowPyrLK(gray[t + 1], gray[t], p1, None, **params)
+            p1, pb = p1.reshape(-1, 2), pb.reshape(-1, 2)
+            ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm(pb - p0[:, 0], axis=1) < fb_threshold)
+            ok &= _inside(p1, W, H) & (res.ravel() <= max_residual)
+            if depth[t + 1] is not None:
+                ok &= value_at(depth[t + 1], p1) >= inset
+            tracks[t + 1, idx[ok]] = p1[ok]
+            valid[t + 1, idx[ok]] = True
         if on_frame is not None:
-            on_frame(t + 1)
+            on_frame(t)
     return tracks, valid
 
 

@@ -1,8 +1,9 @@
 """Visibility from the camera by vectorised ray casting (Moller-Trumbore on candidate ray/face pairs).
 
 Every ray starts at the camera centre, so a face can only hit a ray whose image point lies in the face's projected
-bounding box: faces are binned by that box on an image grid, and only rays in the same cell are tested exactly. Hits are counted strictly
-between the camera and the target point (the target's own faces, hit at the target, are not counted).
+bounding box: faces are binned by that box on an image grid, and only rays in the same cell are tested exactly.
+Hits are counted strictly between the camera and the target point (the target's own faces, hit at the target, are
+not counted). :func:`point_visible` is a cheaper per-frame test against a z-buffer splatted from surface samples.
 """
 from __future__ import annotations
 
@@ -16,8 +17,9 @@ from services.animation.camera import Camera
 
 @dataclass
 class RayHits:
-    """Per ray: ``count`` (N,) distinct points where it crosses the surface before the target; for the nearest hit, ``face`` (N,) (-1 if none),
-    ``bary`` (N, 3) and ``s`` (N,) the fraction of the way from the camera to the target."""
+    """Per ray: ``count`` (N,) distinct points where it crosses the surface before the target; for the nearest hit,
+    ``face`` (N,) (-1 if none), ``bary`` (N, 3) and ``s`` (N,) the fraction of the way from the camera to the
+    target."""
 
     count: np.ndarray
     face: np.ndarray
@@ -123,7 +125,8 @@ def point_visible(uv: torch.Tensor, depth: torch.Tensor, occ_uv: torch.Tensor, o
 
     uv (T, N, 2), depth (T, N) the points; occ_uv (T, M, 2), occ_depth (T, M) dense surface samples; ``cell`` the
     z-buffer's cell size in pixels (about the samples' spacing), ``tol`` the depth slack. Returns (T, N) bool:
-    no sample in the point's cell is nearer than its depth minus ``tol``.
+    no sample in the point's cell or its 8 neighbours is nearer than its depth minus ``tol`` (the neighbours
+    close the holes a sparse splat leaves).
     """
     T = uv.shape[0]
     lo = torch.minimum(uv.reshape(-1, 2).min(0).values, occ_uv.reshape(-1, 2).min(0).values)
@@ -134,6 +137,8 @@ def point_visible(uv: torch.Tensor, depth: torch.Tensor, occ_uv: torch.Tensor, o
         c = ((p - lo) / cell).long().clamp(0, gw - 1)
         return c[..., 1] * gw + c[..., 0] + torch.arange(T).unsqueeze(1) * gw * gw
 
-    zbuf = torch.full((T * gw * gw,), float("inf"))
+    far = float(occ_depth.max()) + 1.0
+    zbuf = torch.full((T * gw * gw,), far)
     zbuf.scatter_reduce_(0, key(occ_uv).reshape(-1), occ_depth.reshape(-1), reduce="amin")
+    zbuf = -torch.nn.functional.max_pool2d(-zbuf.reshape(T, 1, gw, gw), 3, stride=1, padding=1).reshape(-1)
     return depth <= zbuf[key(uv)] + tol

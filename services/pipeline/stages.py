@@ -5,7 +5,7 @@ import json
 
 from services.pipeline.methods import MethodUnavailable
 from services.pipeline.rigging import make_skeleton, make_weights
-from services.pipeline.runner import StageContext, StageFailed
+from services.pipeline.runner import Cancelled, StageContext, StageFailed
 
 GLB = "model/gltf-binary"
 
@@ -67,7 +67,7 @@ def skin_stage(ctx: StageContext) -> None:
 
 
 def animate_stage(ctx: StageContext) -> None:
-    from services.animation.api import animate
+    from services.animation.api import Cancelled as AnimationCancelled, animate
     from services.assets.glb_writer import encode_glb
     from services.assets.gltf_reader import read_skinned
     from services.assets.gltf_validator import assert_valid, validate_glb
@@ -85,10 +85,13 @@ def animate_stage(ctx: StageContext) -> None:
     asset = read_skinned(rig_path)
     video_path, _ = ctx.fetch_upload(ctx.job.inputs["video"])
     opts = ctx.options
-    motion, report, preview = animate(
-        asset.mesh, asset.rig, video_path, camera=opts.get("camera", "auto"), fps=float(opts.get("fps", 10)),
-        max_seconds=float(opts.get("max_seconds", 5)), progress=lambda p: ctx.progress(p * 0.95),
-        should_cancel=ctx.should_cancel, workdir=ctx.workdir)
+    try:
+        motion, report, preview = animate(
+            asset.mesh, asset.rig, video_path, camera=opts.get("camera", "auto"), fps=float(opts.get("fps", 10)),
+            max_seconds=float(opts.get("max_seconds", 5)), progress=lambda p: ctx.progress(p * 0.95),
+            should_cancel=ctx.should_cancel, workdir=ctx.workdir)
+    except AnimationCancelled:
+        raise Cancelled() from None
     ctx.check_cancel()
     data = _encode(encode_glb, asset.mesh, asset.rig, motion=motion)
     assert_valid(validate_glb(data))

@@ -63,3 +63,21 @@ def test_render_job_gives_the_eight_first_frame_images(service):
     image = Image.open(BytesIO(service.client.get(pngs[0]["url"]).content))
     assert image.size == (128, 96)
     assert len(set(image.convert("L").getdata())) > 10  # the mesh is drawn, not a blank frame
+
+
+def test_pipeline_rigs_then_animates_from_the_video(service):
+    mesh, video = REPO / "examples" / "fish" / "fish.glb", REPO / "examples" / "fish" / "input.mp4"
+    ids = {name: service.client.post("/v1/uploads", files={"file": (p.name, p.read_bytes())}).json()["id"]
+           for name, p in (("mesh", mesh), ("video", video))}
+    job = service.client.post("/v1/jobs", json={"type": "pipeline", "inputs": ids,
+                                                "options": {"max_seconds": 2, "fps": 5}}).json()
+    done = service.poll(job["id"], timeout_s=600)
+    assert done["status"] == "succeeded", done["error"]
+    outputs = {o["name"]: o for o in done["outputs"]}
+    assert {"rigged.glb", "animated.glb", "preview.mp4", "report.json"} <= set(outputs)
+    glb = service.client.get(outputs["animated.glb"]["url"]).content
+    report = validate_glb(glb)
+    assert report["issues"]["numErrors"] == 0
+    assert report["info"]["animationCount"] == 1
+    fit = service.client.get(outputs["report.json"]["url"]).json()
+    assert fit["frames"] == 10 and fit["iou_mean"] > 0.8

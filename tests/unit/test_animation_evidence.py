@@ -44,7 +44,7 @@ def test_video_round_trip_and_resampling(tmp_path):
         read_clip(tmp_path / "missing.mp4")
 
 
-def test_white_rule_and_static_background_masks():
+def test_masks_on_white_and_cluttered_backgrounds():
     frames, truth = _disc_clip()
     assert masks.choose_method(frames) == "white"
     white, method = masks.foreground_masks(frames, truth[0])
@@ -52,10 +52,12 @@ def test_white_rule_and_static_background_masks():
     frames, truth = _disc_clip(background=noise_background(128, 128))
     assert masks.choose_method(frames) == "static"
     seed = truth[0]
-    got, method = masks.foreground_masks(frames, seed, backward_flow=dense_flow(frames, backward=True))
-    assert method == "static"
-    iou = (got & truth).sum(axis=(1, 2)) / (got | truth).sum(axis=(1, 2))
-    assert iou.min() > 0.93
+    back = dense_flow(frames, backward=True)
+    for method in ("auto", "grabcut"):  # auto picks static for a still border
+        got, used = masks.foreground_masks(frames, seed, method=method, backward_flow=back)
+        assert used == ("static" if method == "auto" else "grabcut")
+        iou = (got & truth).sum(axis=(1, 2)) / (got | truth).sum(axis=(1, 2))
+        assert iou.min() > 0.93
 
 
 def test_lk_tracks_follow_the_disc_and_stop_at_its_edge():

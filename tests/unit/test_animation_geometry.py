@@ -11,7 +11,7 @@ from services.animation import synthetic
 from services.animation.camera import from_preset, look_at
 from services.animation.deform import SurfacePoints, joint_transforms, max_influences, pose_mesh, sample_faces, skin
 from services.animation.render import preset_of
-from services.animation.visibility import joint_anchors, visible_vertices
+from services.animation.visibility import joint_anchors, point_visible, visible_vertices
 from services.assets.cameras import PRESETS
 from services.rig.kinematics import pose_vertices
 
@@ -21,14 +21,16 @@ def tube():
     return synthetic.tube(bones=3, rings=16, segments=10)
 
 
+def _f64(a) -> torch.Tensor:
+    return torch.as_tensor(a, dtype=torch.float64)
+
+
 def test_topk_skinning_equals_dense_lbs(tube):
     V, F, rig = tube
     rng = np.random.default_rng(0)
     q = Rotation.from_rotvec(rng.normal(0, 0.4, (5 * rig.num_joints, 3))).as_quat().reshape(5, rig.num_joints, 4)
     tr = rng.normal(0, 0.1, (5, 3))
-    ref, ref_j = pose_vertices(torch.as_tensor(V, dtype=torch.float64), torch.as_tensor(rig.weights, dtype=torch.float64),
-                               torch.as_tensor(rig.joints, dtype=torch.float64), rig.parents.tolist(),
-                               torch.as_tensor(q), torch.as_tensor(tr))
+    ref, ref_j = pose_vertices(*map(_f64, (V, rig.weights, rig.joints)), rig.parents.tolist(), _f64(q), _f64(tr))
     ours, ours_j = pose_mesh(V, rig.weights, rig.joints, rig.parents, q, tr)
     assert max_influences(rig.weights) <= 4
     np.testing.assert_allclose(ours, ref.numpy(), atol=1e-5)
@@ -43,8 +45,8 @@ def test_barycentric_points_follow_their_face(tube):
     corner = SurfacePoints.on_faces(V, F, rig.weights, face, np.eye(3)[np.zeros(50, int)])
     np.testing.assert_allclose(corner.rest.numpy(), V[F[face, 0]], atol=1e-6)
     q = np.tile(np.array([0, 0, 0, 1.0]), (1, rig.num_joints, 1))
-    R, t, _ = joint_transforms(torch.as_tensor(rig.joints), rig.parents.tolist(), torch.as_tensor(q, dtype=torch.float32),
-                               torch.zeros(1, 3))
+    R, t, _ = joint_transforms(torch.as_tensor(rig.joints), rig.parents.tolist(),
+                               torch.as_tensor(q, dtype=torch.float32), torch.zeros(1, 3))
     np.testing.assert_allclose(skin(pts, R, t)[0].numpy(), pts.rest.numpy(), atol=1e-6)  # rest pose is identity
 
 
@@ -72,3 +74,14 @@ def test_ray_casting_finds_the_visible_cap_of_a_sphere():
     hits = joint_anchors(cam, np.array([[0.0, 0.0, 0.0], [0.02, 0.01, 0.0], [0.0, 0.0, 2.5]]), V, F)
     assert hits.count.tolist() == [1, 1, 0]  # inside: behind one surface (the first ray meets a vertex), outside: none
     assert hits.s[0] == pytest.approx(2 / 3, abs=2e-3)  # first hit near (0, 0, 1)
+
+
+def test_splatted_zbuffer_hides_the_far_side():
+    m = trimesh.creation.icosphere(4)
+    V = np.asarray(m.vertices, dtype=np.float32)
+    cam = look_at((0, 0, 3), fov=0.69, width=128, height=128)
+    uv, z = cam.project(torch.as_tensor(V))
+    # vertices 2 px apart; a cell of 1.5 spacings and 10 % of the size in depth slack, as the optimiser uses
+    seen = point_visible(uv[None], z[None], uv[None], z[None], cell=3.0, tol=0.2)[0].numpy()
+    clear = np.abs(V[:, 2] - 1 / 3) > 0.2
+    assert (seen == (V[:, 2] > 1 / 3))[clear].all()

@@ -13,9 +13,10 @@ from services.animation import raster
 from services.animation.animate import AnimateConfig, Cancelled, animate
 from services.animation.camera import from_preset
 from services.animation.camera_fit import choose_preset, refine, silhouette_iou
-from services.animation.optimize import Config, Stage
-from services.animation.protocol import render_case, run_case, tube_case
-from services.animation.video import write_video
+from services.animation.optimize import Config, Stage, Weights
+from services.animation.protocol import evaluate_folder, render_case, run_case, tube_case
+from services.animation.api import animate as service_animate
+from services.animation.video import read_clip, write_video
 
 SMALL = AnimateConfig(work_side=256, samples=1600, optimize=Config(stages=(Stage(64, 800, 60, 3e-2),
                                                                            Stage(128, 1600, 40, 1e-2))))
@@ -29,10 +30,11 @@ def one_thread():
     torch.set_num_threads(threads)
 
 
-@pytest.mark.parametrize("background", ["white", "noise"])
-def test_recovers_a_known_motion(background):
+@pytest.mark.parametrize("background, flow", [("white", 0.0), ("noise", 0.0), ("white", 0.1)])
+def test_recovers_a_known_motion(background, flow):
     """A 3-bone tube bending in and out of the image plane, 2 s at 30 fps, recovered at 10 fps from 256 px."""
-    r = run_case(tube_case(seconds=2.0, background=background), size=256, config=SMALL)
+    config = replace(SMALL, optimize=replace(SMALL.optimize, weights=Weights(flow=flow)))
+    r = run_case(tube_case(seconds=2.0, background=background), size=256, config=config)
     assert r["frames"] == 20 and r["mask_method"] == ("white" if background == "white" else "static")
     assert r["joint_error_pct"] < 3.5  # measured 2.3 (white) and 2.0 (noise) % of the bbox diagonal
     assert r["iou"] > 0.94 and r["iou_min"] > 0.9  # measured 0.965 / 0.958 means
@@ -79,3 +81,31 @@ def test_auto_camera_picks_and_refines_the_view():
     cam, info = refine(from_preset(name, 256, 256), V, F, got)
     assert start < 0.9 and info["iou_after"] > 0.97
     assert math.isclose(silhouette_iou(cam, V, F, got), info["iou_after"], abs_tol=0.02)
+
+
+def test_eval_folder_schema(tmp_path, shared_dir):
+    """``puppeteer3d eval animation``'s engine on a folder: one animated GLB measured, one unanimated skipped."""
+    rigged = shared_dir / "data" / "rigged" / "quaternius" / "platformer_game_pack"
+    for name in ("Bouncer.glb", "Character_HumanoidRig.glb"):
+        (tmp_path / name).write_bytes((rigged / name).read_bytes())
+    config = AnimateConfig(work_side=128, samples=800, optimize=Config(stages=(Stage(64, 800, 40, 3e-2),)))
+    out = evaluate_folder(tmp_path, seconds=1.0, size=128, config=config)
+    assert out["summary"]["count"] == 1 and len(out["assets"]) == 2
+    assert set(out["summary"]) == {"iou", "joint_error_pct", "jitter_ratio", "seconds_per_clip", "count"}
+    measured, skipped = out["assets"]
+    assert "no animation" in skipped["skipped"]
+    assert measured["joint_error_pct"] < 3.0 and measured["iou"] > 0.9  # measured 0.7 % and 0.98 at 128 px
+
+
+def test_service_entry_returns_a_playable_preview(tmp_path):
+    case = tube_case(seconds=1.0)
+    write_video(tmp_path / "clip.mp4", render_case(case, 256), case.motion.fps)
+    seen = []
+    motion, report, preview = service_animate(case.mesh, case.rig, tmp_path / "clip.mp4", camera="front",
+                                              progress=seen.append, workdir=tmp_path, config=SMALL)
+    (tmp_path / "preview.mp4").write_bytes(preview)
+    clip = read_clip(tmp_path / "preview.mp4", fps=10)
+    assert clip.num_frames == motion.num_frames == 10
+    assert clip.frames.shape[1:3] == (256, 512)  # the video and our render side by side
+    assert seen[-1] == 100.0 and all(b >= a for a, b in zip(seen, seen[1:]))
+    assert report["preview"]["frames"] == 10

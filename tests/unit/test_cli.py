@@ -44,3 +44,14 @@ def test_inspect_reports_joints_and_clips(fixtures_dir):
     glb = next((fixtures_dir / "quaternius").glob("*.glb"))
     report = json.loads(cli("inspect", glb).stdout)
     assert report["joints"] > 0 and "problems" in report
+
+
+def test_eval_animation_scores_a_folder(tmp_path, fixtures_dir):
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "Clownfish.glb").write_bytes((fixtures_dir / "quaternius" / "Clownfish.glb").read_bytes())
+    out = tmp_path / "anim.json"
+    cli("eval", "animation", "--data", tmp_path / "data", "--json", out, "--seconds", "1")
+    result = json.loads(out.read_text())
+    assert result["summary"]["count"] == 1 and set(result["summary"]) >= {"iou", "joint_error_pct", "jitter_ratio",
+                                                                          "seconds_per_clip"}
+    assert result["summary"]["iou"] > 0.8
