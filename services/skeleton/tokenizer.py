@@ -61,23 +61,29 @@ def encode_joints(joints, parents) -> np.ndarray:
     return np.concatenate([[BOS], body.reshape(-1), [EOS]]).astype(np.int64)
 
 
-def decode_joints(tokens, centre: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """Tokens (with or without BOS / EOS / trailing PAD) -> (joints (J, 3) float64, parents (J,) int64, -1 = root).
-
-    Strict: raises TokenError when the body is not a multiple of 4 tokens, holds a special token, or a parent
-    value points outside the sequence. Several roots (parent value 0) are returned as several -1 entries.
-    """
+def _body(tokens, group: int) -> np.ndarray:
+    """The values (token - OFFSET) between an optional BOS and the first EOS/PAD, checked to be whole groups of
+    ``group`` non-special tokens; raises TokenError otherwise."""
     t = np.asarray(tokens, dtype=np.int64).reshape(-1)
     if len(t) and t[0] == BOS:
         t = t[1:]
     stop = np.nonzero((t == EOS) | (t == PAD))[0]
     if len(stop):
         t = t[: stop[0]]
-    if len(t) % TOKENS_PER_JOINT:
-        raise TokenError(f"{len(t)} skeleton tokens is not a multiple of {TOKENS_PER_JOINT}")
+    if len(t) % group:
+        raise TokenError(f"{len(t)} skeleton tokens is not a multiple of {group}")
     if np.any(t < OFFSET) or np.any(t >= VOCAB_SIZE):
         raise TokenError("a special or out-of-vocabulary token inside the skeleton")
-    body = t.reshape(-1, TOKENS_PER_JOINT) - OFFSET
+    return t - OFFSET
+
+
+def decode_joints(tokens, centre: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Tokens (with or without BOS / EOS / trailing PAD) -> (joints (J, 3) float64, parents (J,) int64, -1 = root).
+
+    Strict: raises TokenError when the body is not a multiple of 4 tokens, holds a special token, or a parent
+    value points outside the sequence. Several roots (parent value 0) are returned as several -1 entries.
+    """
+    body = _body(tokens, TOKENS_PER_JOINT).reshape(-1, TOKENS_PER_JOINT)
     parents = body[:, 3] - 1
     if np.any(parents >= len(body)):
         raise TokenError("a parent value points past the last joint")
@@ -98,17 +104,7 @@ def encode_bones(joints, parents) -> np.ndarray:
 def decode_bones(tokens, centre: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Bone-mode tokens -> (joints (J, 3) float64 unique coordinates, bones (B, 2) int64 (parent, child)).
     Bones with identical endpoints are dropped (as the official code does)."""
-    t = np.asarray(tokens, dtype=np.int64).reshape(-1)
-    if len(t) and t[0] == BOS:
-        t = t[1:]
-    stop = np.nonzero((t == EOS) | (t == PAD))[0]
-    if len(stop):
-        t = t[: stop[0]]
-    if len(t) % TOKENS_PER_BONE:
-        raise TokenError(f"{len(t)} skeleton tokens is not a multiple of {TOKENS_PER_BONE}")
-    if np.any(t < OFFSET) or np.any(t >= VOCAB_SIZE):
-        raise TokenError("a special or out-of-vocabulary token inside the skeleton")
-    ends = (t.reshape(-1, 2, 3) - OFFSET)
+    ends = _body(tokens, TOKENS_PER_BONE).reshape(-1, 2, 3)
     uniq, inverse = np.unique(ends.reshape(-1, 3), axis=0, return_inverse=True)
     bones = inverse.reshape(-1, 2)
     bones = bones[bones[:, 0] != bones[:, 1]]
