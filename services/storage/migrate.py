@@ -35,7 +35,8 @@ def _sqlite_file_lock(database_url: str) -> Iterator[None]:
     """SQLite lives on one host: an flock on a sibling file serialises upgrades from several processes (the
     database's own write lock is taken too late to stop two processes reading the same old version)."""
     url = make_url(database_url)
-    if url.get_backend_name() != "sqlite" or not url.database or url.database == ":memory:":
+    if (url.get_backend_name() != "sqlite" or not url.database or url.database == ":memory:"
+            or not Path(url.database).parent.is_dir()):  # no directory: connecting fails as StorageUnavailable
         yield
         return
     with open(f"{url.database}.migrate.lock", "a") as lock:
