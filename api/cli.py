@@ -45,17 +45,27 @@ def _serve(args) -> int:
         for extra in commands:
             # each worker leads its own process group, so stopping it also stops its pool children
             workers.append(subprocess.Popen([sys.executable, "-m", "api.cli", "worker", *extra], cwd=REPO, env=env,
-                                            start_new_session=True))
+                                            start_new_session=True, preexec_fn=_die_with_parent))
     from workers.tasks import enqueue
 
     stop = threading.Event()
     threading.Thread(target=run_forever, args=(backend, enqueue, stop), daemon=True).start()
+    # uvicorn re-raises SIGTERM/SIGINT after its graceful shutdown; with a Python handler installed that becomes
+    # SystemExit here, so the finally below still stops the workers
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
     try:
         uvicorn.run(create_app(settings, backend=backend), host=args.host, port=args.port, log_level="warning")
     finally:
         stop.set()
         _stop_workers(workers, grace_s=WORKER_SHUTDOWN_S)
     return 0
+
+
+def _die_with_parent() -> None:
+    """In a worker child before exec: the kernel sends it SIGTERM if `serve` dies, even by SIGKILL (Linux)."""
+    import ctypes
+
+    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
 def _stop_workers(workers: list[subprocess.Popen], grace_s: float) -> None:
