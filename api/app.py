@@ -4,6 +4,7 @@ from __future__ import annotations
 import logging
 from contextlib import asynccontextmanager
 
+import anyio.to_thread
 from fastapi import FastAPI, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.middleware.cors import CORSMiddleware
@@ -20,6 +21,8 @@ from services.settings import Settings
 log = logging.getLogger("puppeteer3d.api")
 JSON_BODY_LIMIT = 1 << 20
 MULTIPART_OVERHEAD = 64 * 1024
+KEYS_RECHECK_S = 1.0
+THREADPOOL_THREADS = 8
 
 
 def create_app(settings: Settings | None = None, *, backend=None, enqueue=None, broker_ping=None,
@@ -45,6 +48,8 @@ def create_app(settings: Settings | None = None, *, backend=None, enqueue=None, 
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
+        # the handlers' blocking work (database, broker) runs in this many threads; more only contend for the GIL
+        anyio.to_thread.current_default_thread_limiter().total_tokens = THREADPOOL_THREADS
         yield
 
     app = FastAPI(title="Puppeteer3D API", version="1.0.0", lifespan=lifespan,
@@ -58,12 +63,13 @@ def create_app(settings: Settings | None = None, *, backend=None, enqueue=None, 
     app.state.send_webhook = send_webhook
     app.state.rate_limiter = RateLimiter(settings.limits.request_rate_per_s, settings.limits.request_burst,
                                          settings.redis_url)
-    keys_cache = {"value": None}
+    keys_cache = {"value": False}
 
     def keys_required() -> bool:
-        # Once a key exists it stays required; until then the embedded default serves one local tenant.
+        # Once a key exists it stays required (fail closed); until then the embedded default serves one local
+        # tenant. Keys made by another process (`puppeteer3d keys create`) bind within KEYS_RECHECK_S.
         if not keys_cache["value"]:
-            keys_cache["value"] = backend.store.has_api_keys()
+            keys_cache["value"] = backend.store.has_api_keys(max_age_s=KEYS_RECHECK_S)
         return keys_cache["value"]
 
     app.state.keys_required = keys_required

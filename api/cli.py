@@ -54,7 +54,13 @@ def _serve(args) -> int:
     # SystemExit here, so the finally below still stops the workers
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
     try:
-        uvicorn.run(create_app(settings, backend=backend), host=args.host, port=args.port, log_level="warning")
+        if args.api_processes > 1:
+            # each process builds its own app and stores from the environment (create_app's defaults); the rate
+            # limit is shared through Redis when REDIS_URL is set, else it applies per process
+            uvicorn.run("api.app:create_app", factory=True, workers=args.api_processes, host=args.host,
+                        port=args.port, log_level="warning")
+        else:
+            uvicorn.run(create_app(settings, backend=backend), host=args.host, port=args.port, log_level="warning")
     finally:
         stop.set()
         _stop_workers(workers, grace_s=WORKER_SHUTDOWN_S)
@@ -204,6 +210,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--host", default="127.0.0.1")
     s.add_argument("--port", type=int, default=8000)
     s.add_argument("--no-workers", action="store_true")
+    s.add_argument("--api-processes", type=int, default=int(os.environ.get("P3D_API_PROCESSES", 1)),
+                   help="HTTP server processes (default $P3D_API_PROCESSES or 1); more use more cores")
     s.set_defaults(fn=_serve)
     s = sub.add_parser("worker", help="run one Celery worker")
     s.add_argument("--queue", required=True, choices=["skeleton", "skin", "animate", "webhooks"])

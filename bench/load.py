@@ -3,7 +3,7 @@ fixed request rate (a request is sent on schedule whether or not earlier ones ha
 up as latency rather than as a lower offered rate). Bounded in count and time. Prints throughput, median and p99 per
 operation, and errors (transport errors, timeouts and any status other than 202 for submit, 200/304 for poll).
 
-    .venv/bin/python bench/load.py [--rate 200] [--seconds 15] [--production]
+    .venv/bin/python bench/load.py [--rate 200] [--seconds 15] [--production] [--api-processes 2]
 
 Embedded by default (SQLite, local blobs, filesystem broker); ``--production`` uses the machine's Redis (database
 14, flushed), a fresh PostgreSQL database and local blobs. No workers run: jobs stay queued, so this measures the
@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import json
 import os
 import random
 import sys
@@ -22,20 +23,30 @@ import tempfile
 import time
 from pathlib import Path
 
+import httptools
 import httpx
+import uvloop
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from bench.http1 import Client  # noqa: E402
 from tests.e2e.service import REPO, Service  # noqa: E402
 
 CUBE_OBJ = (b"v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nv 0 0 1\nv 1 0 1\nv 1 1 1\nv 0 1 1\n"
             b"f 1 3 2\nf 1 4 3\nf 5 6 7\nf 5 7 8\nf 1 2 6\nf 1 6 5\nf 2 3 7\nf 2 7 6\nf 3 4 8\nf 3 8 7\nf 4 1 5\nf 4 5 8\n")
 
 
-def cpu_seconds(pid: int) -> float:
-    """User + system CPU of a process (Linux /proc), to report the server's cost per request apart from
-    contention: on a shared 2-core machine the wall-clock figures depend on whatever else runs."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+def cpu_seconds(pgid: int) -> float:
+    """User + system CPU of the live processes of a process group (Linux /proc), to report the server's cost per
+    request apart from contention: on a shared 2-core machine the wall-clock figures depend on whatever else runs."""
+    total = 0.0
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == pgid:
+            total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return total
 
 
 def pct(values: list[float], q: float) -> float:
@@ -44,46 +55,51 @@ def pct(values: list[float], q: float) -> float:
 
 
 async def drive(url: str, rate: float, seconds: float, submit_share: float, timeout_s: float) -> dict:
-    limits = httpx.Limits(max_connections=64, max_keepalive_connections=64)
-    async with httpx.AsyncClient(base_url=url, timeout=timeout_s, limits=limits) as client:
-        up = await client.post("/v1/uploads", files={"file": ("cube.obj", CUBE_OBJ)})
+    # the upload (multipart) goes through httpx; the measured requests through the lean client
+    async with httpx.AsyncClient(base_url=url, timeout=timeout_s) as setup:
+        up = await setup.post("/v1/uploads", files={"file": ("cube.obj", CUBE_OBJ)})
         up.raise_for_status()
-        upload_id = up.json()["id"]
-        first = await client.post("/v1/jobs", json={"type": "rig", "inputs": {"mesh": upload_id}})
-        first.raise_for_status()
-        job_ids = [first.json()["id"]]
-        lat: dict[str, list[float]] = {"submit": [], "poll": []}
-        errors: dict[str, int] = {}
-        rng = random.Random(0)
+    upload_id = up.json()["id"]
+    host, port = url.removeprefix("http://").split(":")
+    client = Client(host, int(port), max_connections=64, timeout_s=timeout_s)
+    submit_body = json.dumps({"type": "rig", "inputs": {"mesh": upload_id}}).encode()
+    first = await client.request("POST", "/v1/jobs", submit_body)
+    if first.status_code != 202:
+        raise RuntimeError(f"first submission answered {first.status_code}: {bytes(first.body)[:300]!r}")
+    job_ids = [first.json()["id"]]
+    lat: dict[str, list[float]] = {"submit": [], "poll": []}
+    errors: dict[str, int] = {}
+    rng = random.Random(0)
 
-        async def one(kind: str) -> None:
-            t = time.perf_counter()
-            try:
-                if kind == "submit":
-                    r = await client.post("/v1/jobs", json={"type": "rig", "inputs": {"mesh": upload_id}})
-                    ok = r.status_code == 202
-                    if ok:
-                        job_ids.append(r.json()["id"])
-                else:
-                    r = await client.get(f"/v1/jobs/{rng.choice(job_ids)}")
-                    ok = r.status_code in (200, 304)
-                status = str(r.status_code)
-            except httpx.HTTPError as exc:
-                ok, status = False, type(exc).__name__
-            lat[kind].append((time.perf_counter() - t) * 1000)
-            if not ok:
-                errors[f"{kind} {status}"] = errors.get(f"{kind} {status}", 0) + 1
+    async def one(kind: str) -> None:
+        t = time.perf_counter()
+        try:
+            if kind == "submit":
+                r = await client.request("POST", "/v1/jobs", submit_body)
+                ok = r.status_code == 202
+                if ok:
+                    job_ids.append(r.json()["id"])
+            else:
+                r = await client.request("GET", f"/v1/jobs/{rng.choice(job_ids)}")
+                ok = r.status_code in (200, 304)
+            status = str(r.status_code)
+        except (OSError, asyncio.TimeoutError, httptools.HttpParserError) as exc:
+            ok, status = False, type(exc).__name__
+        lat[kind].append((time.perf_counter() - t) * 1000)
+        if not ok:
+            errors[f"{kind} {status}"] = errors.get(f"{kind} {status}", 0) + 1
 
-        total = int(rate * seconds)
-        tasks = []
-        start = time.perf_counter()
-        for i in range(total):
-            delay = start + i / rate - time.perf_counter()
-            if delay > 0:
-                await asyncio.sleep(delay)
-            tasks.append(asyncio.create_task(one("submit" if rng.random() < submit_share else "poll")))
-        await asyncio.gather(*tasks)
-        wall = time.perf_counter() - start
+    total = int(rate * seconds)
+    tasks = []
+    start = time.perf_counter()
+    for i in range(total):
+        delay = start + i / rate - time.perf_counter()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        tasks.append(asyncio.create_task(one("submit" if rng.random() < submit_share else "poll")))
+    await asyncio.gather(*tasks)
+    wall = time.perf_counter() - start
+    await client.close()
     return {"lat": lat, "errors": errors, "wall": wall, "total": total}
 
 
@@ -94,6 +110,7 @@ def main() -> int:
     ap.add_argument("--submit-share", type=float, default=0.5)
     ap.add_argument("--timeout", type=float, default=10)
     ap.add_argument("--production", action="store_true", help="Redis + PostgreSQL instead of the embedded stores")
+    ap.add_argument("--api-processes", type=int, default=1, help="`serve --api-processes`")
     args = ap.parse_args()
     seconds = min(args.seconds, 120)
     with tempfile.TemporaryDirectory(prefix="p3d-load-") as tmp, contextlib.ExitStack() as stack:
@@ -108,12 +125,12 @@ def main() -> int:
             r.flushdb()
             stack.callback(r.flushdb)
             env.update(REDIS_URL="redis://127.0.0.1:6379/14", DATABASE_URL=stack.enter_context(fresh_postgres_database()))
-        service = Service(env, Path(tmp), workers=False)
+        service = Service(env, Path(tmp), workers=False, api_processes=args.api_processes)
         stack.callback(service.stop)
         service.wait_ready()
-        cpu0 = cpu_seconds(service.proc.pid)
-        res = asyncio.run(drive(service.url, args.rate, seconds, args.submit_share, args.timeout))
-        cpu = cpu_seconds(service.proc.pid) - cpu0
+        cpu0, client0 = cpu_seconds(service.proc.pid), time.process_time()
+        res = uvloop.run(drive(service.url, args.rate, seconds, args.submit_share, args.timeout))
+        cpu, client = cpu_seconds(service.proc.pid) - cpu0, time.process_time() - client0
         load = os.getloadavg()[0]
     done = sum(len(v) for v in res["lat"].values())
     mode = "production (Redis + PostgreSQL)" if args.production else "embedded (SQLite + filesystem broker)"
@@ -123,7 +140,8 @@ def main() -> int:
         print(f"  {kind:6s} n={len(values):5d}  median {pct(values, 0.5):7.1f} ms  p99 {pct(values, 0.99):7.1f} ms  "
               f"max {max(values, default=float('nan')):7.1f} ms")
     print(f"  server CPU: {cpu:.1f} s for {done} requests = {cpu / max(done, 1) * 1000:.1f} ms/request "
-          f"(one core sustains ~{done / max(cpu, 1e-9):.0f} req/s); load average {load:.1f} on {os.cpu_count()} cores")
+          f"(one core sustains ~{done / max(cpu, 1e-9):.0f} req/s); load client CPU {client:.1f} s; "
+          f"load average {load:.1f} on {os.cpu_count()} cores")
     n_err = sum(res["errors"].values())
     print(f"  errors: {n_err}" + (f" {res['errors']}" if n_err else ""))
     worst = max(pct(v, 0.99) for v in res["lat"].values())

@@ -15,36 +15,46 @@ from api.deps import backend, tenant
 from api.idempotency import idempotent
 from api.problems import Problem
 from api.routes.viewer import viewer_url
+from api.urls import JOBS_PREFIX, job_url
 from api.schemas import OPTIONS_MODEL, Job, JobCreate, JobList
 from services.pipeline import flow, methods
 
-router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+router = APIRouter(prefix=JOBS_PREFIX, tags=["jobs"])
 log = logging.getLogger("puppeteer3d.api")
 POLL_SECONDS = 2
+QUEUE_SNAPSHOT_S = 1.0  # queue positions are counted in a snapshot of the queue at most this old
 TERMINAL = ("succeeded", "failed", "cancelled")
 NEEDS = {"rig": {"mesh": ("mesh", "rig")}, "render": {"mesh": ("mesh", "rig")},
          "animate": {"rig": ("rig",), "video": ("video",)},
          "pipeline": {"mesh": ("mesh", "rig"), "video": ("video",)}}
 
 
-def job_body(request: Request, be, job, queue_position: int | None) -> dict:
+def queue_state(be, job) -> tuple[int | None, int | None]:
+    """(queue position, ETA seconds) of a job; database reads, so call it in the threadpool."""
+    position = be.store.queue_position(job, max_age_s=QUEUE_SNAPSHOT_S) if job.status == "queued" else None
+    eta = be.store.eta_seconds(job, position) if job.status in ("queued", "running") else None
+    return position, eta
+
+
+def job_body(request: Request, be, job, state: tuple[int | None, int | None] = (None, None)) -> dict:
+    """The Job resource; ``state`` from :func:`queue_state`."""
+    queue_position, eta = state
     outputs = []
     for o in job.outputs or []:
         url = be.blobs.url_for(o["blob_key"], be.settings.limits.presign_expiry_s, o["name"])
         expires = None
         if url is None:
-            url = str(request.url_for("download_output", job_id=job.id, name=o["name"]))
+            url = job_url(request, job.id, "outputs", o["name"])
         else:
             expires = datetime.now(timezone.utc) + timedelta(seconds=be.settings.limits.presign_expiry_s)
         outputs.append({"name": o["name"], "kind": o["kind"], "media_type": o["media_type"], "bytes": o["bytes"],
                         "sha256": o["sha256"], "url": url, "expires_at": expires})
-    eta = be.store.eta_seconds(job, queue_position) if job.status in ("queued", "running") else None
     body = Job(id=job.id, type=str(job.type), status=str(job.status), stage=job.stage, progress=job.progress,
                queue_position=queue_position, eta_seconds=eta, attempts=job.attempts, inputs=job.inputs or {},
                options=job.options or {}, outputs=outputs,
                error={"code": job.error_code, "message": job.error_message or ""} if job.error_code else None,
                created_at=job.created_at, started_at=job.started_at, finished_at=job.finished_at,
-               expires_at=job.expires_at, links={"self": str(request.url_for("get_job", job_id=job.id)),
+               expires_at=job.expires_at, links={"self": job_url(request, job.id),
                                                  "viewer": viewer_url(request, be, job)})
     return body.model_dump(mode="json")
 
@@ -122,16 +132,16 @@ async def _create_job(request: Request, spec: JobCreate, tenant_id: str, be) -> 
         expires = datetime.now(timezone.utc) + timedelta(seconds=be.settings.limits.job_retention_s)
         job = be.store.create_job(tenant_id, spec.type, inputs, options,
                                   max_attempts=be.settings.limits.max_attempts, expires_at=expires)
-        return job, be.store.queue_position(job)
+        return job, queue_state(be, job)
 
-    job, position = await run_in_threadpool(accept)
+    job, state = await run_in_threadpool(accept)
     # The row is durable before the message is sent; if the broker is down the sweeper enqueues it later, so a
     # broker outage must not turn an accepted job into an error (the client would retry and create a duplicate).
     try:
         await run_in_threadpool(request.app.state.enqueue, job.id, flow.first_stage(job.type))
     except Exception as exc:  # any broker failure: kombu/redis raise many types
         log.warning("could not enqueue job %s (%s); the sweeper will", job.id, type(exc).__name__)
-    body = job_body(request, be, job, position)
+    body = job_body(request, be, job, state)
     return 202, body, {"Location": f"/v1/jobs/{job.id}", "Retry-After": str(POLL_SECONDS), "ETag": _etag(body)}
 
 
@@ -144,14 +154,17 @@ async def list_jobs(request: Request, tenant_id: str = Depends(tenant), be=Depen
     def read():
         if ids:
             found = [be.store.get_job(tenant_id, i) for i in ids.split(",")[:100]]
-            return [j for j in found if j is not None], None
-        try:
-            return be.store.list_jobs(tenant_id, status=status, type=type, page_size=page_size, page_token=page_token)
-        except ValueError as exc:
-            raise Problem("invalid_request", f"page_token: {exc}") from None
+            jobs, token = [j for j in found if j is not None], None
+        else:
+            try:
+                jobs, token = be.store.list_jobs(tenant_id, status=status, type=type, page_size=page_size,
+                                                 page_token=page_token)
+            except ValueError as exc:
+                raise Problem("invalid_request", f"page_token: {exc}") from None
+        return [(j, queue_state(be, j)) for j in jobs], token
 
-    jobs, token = await run_in_threadpool(read)
-    bodies = [job_body(request, be, j, be.store.queue_position(j) if j.status == "queued" else None) for j in jobs]
+    listed, token = await run_in_threadpool(read)
+    bodies = [job_body(request, be, j, state) for j, state in listed]
     return {"jobs": bodies, "next_page_token": token}
 
 
@@ -162,10 +175,10 @@ async def get_job(request: Request, job_id: str, tenant_id: str = Depends(tenant
         job = be.store.get_job(tenant_id, job_id)
         if job is None:
             raise Problem("not_found", f"no job {job_id}")
-        return job, be.store.queue_position(job) if job.status == "queued" else None
+        return job, queue_state(be, job)
 
-    job, position = await run_in_threadpool(read)
-    body = job_body(request, be, job, position)
+    job, state = await run_in_threadpool(read)
+    body = job_body(request, be, job, state)
     etag = _etag(body)
     headers = {"ETag": etag, "Cache-Control": "no-cache"}
     if job.status not in TERMINAL:
@@ -188,7 +201,8 @@ async def cancel_job(request: Request, job_id: str, tenant_id: str = Depends(ten
     job = await run_in_threadpool(cancel)
     if job.status in TERMINAL:  # a queued job is cancelled at once: tell its webhooks
         await run_in_threadpool(_emit_cancelled, request, be, job.id)
-    return JSONResponse(job_body(request, be, job, None), status_code=202)
+    state = await run_in_threadpool(queue_state, be, job)
+    return JSONResponse(job_body(request, be, job, state), status_code=202)
 
 
 def _emit_cancelled(request: Request, be, job_id: str) -> None:

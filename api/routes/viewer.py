@@ -15,8 +15,9 @@ from fastapi.responses import HTMLResponse, RedirectResponse, StreamingResponse
 from api import viewer_tokens
 from api.deps import backend, tenant
 from api.problems import Problem
+from api.urls import JOBS_PREFIX, job_url
 
-router = APIRouter(prefix="/v1/jobs", tags=["viewer"])
+router = APIRouter(prefix=JOBS_PREFIX, tags=["viewer"])
 TEMPLATE = Path(__file__).resolve().parents[1] / "templates" / "viewer.html"
 INPUT_VIDEO = "input-video"
 CSP = ("default-src 'none'; script-src 'self' 'unsafe-inline'; style-src 'unsafe-inline'; img-src 'self' blob: data:; "
@@ -27,7 +28,7 @@ PAGE_HEADERS = {"Content-Security-Policy": CSP, "Referrer-Policy": "no-referrer"
 
 def viewer_url(request: Request, be, job) -> str:
     token = viewer_tokens.make_token(viewer_tokens.server_secret(be.settings.data_dir), job.tenant_id, job.id)
-    return f"{request.url_for('job_viewer', job_id=job.id)}?token={token}"
+    return f"{job_url(request, job.id, 'viewer')}?token={token}"
 
 
 def _job_for_token(be, job_id: str, token: str | None):

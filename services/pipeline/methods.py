@@ -3,11 +3,18 @@ fallback. ``auto`` picks the best installed one."""
 from __future__ import annotations
 
 import json
+import threading
+import time
 from pathlib import Path
 
 from services.settings import Settings
 
 CHECKPOINT_GLOBS = {"skeleton": "skeleton-*/model.pt", "skin": "skin-*/model.pt"}
+# every job submission validates its methods: the models folder is listed at most every LISTING_TTL_S per process
+# (a checkpoint dropped in is used within that)
+LISTING_TTL_S = 2.0
+_listings: dict[tuple[str, str], tuple[float, Path | None, bool]] = {}
+_listings_lock = threading.Lock()
 
 
 class MethodUnavailable(ValueError):
@@ -16,9 +23,7 @@ class MethodUnavailable(ValueError):
 
 def installed_checkpoint(kind: str, settings: Settings) -> Path | None:
     """The newest ``models/{kind}-*/model.pt``, or None."""
-    root = Path(settings.models_dir)
-    found = sorted(root.glob(CHECKPOINT_GLOBS[kind])) if root.is_dir() else []
-    return found[-1] if found else None
+    return _listing(kind, settings)[0]
 
 
 def preferred_by_auto(checkpoint: Path) -> bool:
@@ -28,13 +33,29 @@ def preferred_by_auto(checkpoint: Path) -> bool:
     return metrics.is_file() and bool(json.loads(metrics.read_text()).get("auto"))
 
 
+def _listing(kind: str, settings: Settings) -> tuple[Path | None, bool]:
+    """(newest checkpoint of ``kind`` or None, whether ``auto`` prefers it), cached for LISTING_TTL_S."""
+    key, now = (str(settings.models_dir), kind), time.monotonic()
+    with _listings_lock:
+        cached = _listings.get(key)
+    if cached is not None and now - cached[0] < LISTING_TTL_S:
+        return cached[1], cached[2]
+    root = Path(settings.models_dir)
+    found = sorted(root.glob(CHECKPOINT_GLOBS[kind])) if root.is_dir() else []
+    checkpoint = found[-1] if found else None
+    auto = checkpoint is not None and preferred_by_auto(checkpoint)
+    with _listings_lock:
+        _listings[key] = (now, checkpoint, auto)
+    return checkpoint, auto
+
+
 def resolve(kind: str, requested: str, settings: Settings) -> str:
     """kind 'skeleton' | 'skin'; requested 'auto' | 'model' | 'geometric' -> 'model' | 'geometric'."""
     if requested == "geometric":
         return "geometric"
-    checkpoint = installed_checkpoint(kind, settings)
+    checkpoint, auto = _listing(kind, settings)
     if requested == "model":
         if checkpoint is None:
             raise MethodUnavailable(f"no {kind} checkpoint is installed in {settings.models_dir}; use 'geometric' or 'auto'")
         return "model"
-    return "model" if checkpoint is not None and preferred_by_auto(checkpoint) else "geometric"
+    return "model" if auto else "geometric"

@@ -34,7 +34,8 @@ def make_engine(database_url: str) -> Engine:
     if url.get_backend_name() == "sqlite":
         if url.database in {None, "", ":memory:"}:
             raise ValueError("an in-memory SQLite database is private to one connection: use a file path")
-        engine = create_engine(url, connect_args={"timeout": 30})
+        # as many pooled connections as the API's threadpool has threads: no connect + PRAGMAs per request
+        engine = create_engine(url, connect_args={"timeout": 30}, pool_size=10, max_overflow=10)
         event.listen(engine, "connect", _sqlite_connect)
         event.listen(engine, "begin", _sqlite_begin)
         return engine

@@ -21,6 +21,9 @@ Every method raises StorageUnavailable when the database cannot be reached or ti
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
+import bisect
+import threading
+import time
 from contextlib import contextmanager
 from datetime import datetime, timedelta
 from typing import Any, TypeVar
@@ -63,6 +66,9 @@ MAX_ERROR_MESSAGE = 4000
 ATTEMPTS_EXHAUSTED = "attempts_exhausted"
 
 
+RUN_MEAN_TTL_S = 10.0
+
+
 class JobStore:
     def __init__(self, database_url: str, *, clock: Clock = utc_now) -> None:
         """``database_url``: ``sqlite:///path/to/file.db`` or ``postgresql://user@host/db``. The schema must
@@ -70,6 +76,14 @@ class JobStore:
         self._engine = make_engine(database_url)
         self._writer = writer(self._engine)
         self._clock = clock
+        # (job type, history) -> (monotonic time, mean run seconds or None): ETAs are estimates, and every status read of a
+        # queued job needs one, so the history query runs at most every RUN_MEAN_TTL_S per type and process
+        self._run_means: dict[tuple[str, int], tuple[float, float | None]] = {}
+        self._run_means_lock = threading.Lock()
+        self._has_keys: tuple[float, bool] | None = None  # (monotonic time, answer) of has_api_keys
+        # (monotonic time, sorted (created_at, id) of the queued jobs) for queue_position(max_age_s=...)
+        self._queue: tuple[float, list[tuple[datetime, str]]] | None = None
+        self._queue_lock = threading.Lock()
 
     def close(self) -> None:
         self._engine.dispose()
@@ -119,6 +133,7 @@ class JobStore:
         )
         with self._tx(write=True) as session:
             session.add(row)
+        self._has_keys = None
         return IssuedApiKey(ApiKey(row.id, row.tenant_id, row.prefix, row.created_at, row.revoked_at), secret)
 
     def revoke_api_key(self, tenant_id: str, key_id: str) -> bool:
@@ -127,13 +142,20 @@ class JobStore:
             if row is None or row.tenant_id != tenant_id or row.revoked_at is not None:
                 return False
             row.revoked_at = self._clock()
+            self._has_keys = None
             return True
 
-    def has_api_keys(self) -> bool:
-        """Whether any unrevoked key exists (the API requires keys once one does)."""
+    def has_api_keys(self, max_age_s: float = 0.0) -> bool:
+        """Whether any unrevoked key exists (the API requires keys once one does). With ``max_age_s``, an answer
+        read at most that long ago is reused; a key created or revoked through this store invalidates it."""
+        now = time.monotonic()
+        if self._has_keys is not None and now - self._has_keys[0] < max_age_s:
+            return self._has_keys[1]
         query = select(ApiKeyRow.id).where(ApiKeyRow.revoked_at.is_(None)).limit(1)
         with self._tx() as session:
-            return session.scalar(query) is not None
+            found = session.scalar(query) is not None
+        self._has_keys = (now, found)
+        return found
 
     def authenticate(self, key: str) -> Tenant | None:
         """The tenant owning ``key``, or None for an unknown or revoked key."""
@@ -236,6 +258,9 @@ class JobStore:
         )
         with self._tx(write=True) as session:
             session.add(row)
+        with self._queue_lock:
+            if self._queue is not None:
+                bisect.insort(self._queue[1], (row.created_at, row.id))
         return _job(row)
 
     def get_job(self, tenant_id: str, job_id: str) -> Job | None:
@@ -245,9 +270,11 @@ class JobStore:
 
     def get_job_by_id(self, job_id: str) -> Job | None:
         """Any tenant's job: for workers and sweepers, which act on job ids alone. The API uses get_job."""
-        with self._tx() as session:
-            row = session.get(JobRow, job_id)
-            return None if row is None else _job(row)
+        # a Core read: every status poll lands here, and the ORM's identity map and unit of work cost 2-3x
+        query = select(JobRow.__table__).where(JobRow.id == job_id)
+        with db_errors(), self._engine.connect() as conn:
+            row = conn.execute(query).first()
+        return None if row is None else _job(row)
 
     def list_jobs(
         self,
@@ -296,10 +323,24 @@ class JobStore:
         with self._tx() as session:
             return int(session.scalar(query) or 0)
 
-    def queue_position(self, job: Job) -> int | None:
-        """How many queued jobs, of any tenant, were created before this one; None unless it is queued."""
+    def queue_position(self, job: Job, max_age_s: float = 0.0) -> int | None:
+        """How many queued jobs, of any tenant, were created before this one; None unless it is queued. With
+        ``max_age_s``, counted in a snapshot of the queue read at most that long ago (plus the jobs created and
+        less the jobs changed through this store since): one query per interval instead of a count per call."""
         if job.status is not JobStatus.QUEUED:
             return None
+        if max_age_s > 0:
+            with self._queue_lock:
+                snapshot = self._queue
+            if snapshot is None or time.monotonic() - snapshot[0] >= max_age_s:
+                read_at = time.monotonic()
+                query = (select(JobRow.created_at, JobRow.id).where(JobRow.status == JobStatus.QUEUED.value)
+                         .order_by(JobRow.created_at, JobRow.id))
+                with db_errors(), self._engine.connect() as conn:
+                    snapshot = (read_at, [(created, id_) for created, id_ in conn.execute(query)])
+                with self._queue_lock:
+                    self._queue = snapshot
+            return bisect.bisect_left(snapshot[1], (job.created_at, job.id))
         query = select(func.count()).where(
             JobRow.status == JobStatus.QUEUED.value,
             or_(
@@ -323,26 +364,36 @@ class JobStore:
         if job.status is JobStatus.RUNNING and job.started_at is not None and job.progress > 0:
             elapsed = (now - job.started_at).total_seconds()
             return round(elapsed * (100 - job.progress) / job.progress)
-        query = (
-            select(JobRow.started_at, JobRow.finished_at)
-            .where(
-                JobRow.type == job.type.value,
-                JobRow.status == JobStatus.SUCCEEDED.value,
-                JobRow.started_at.is_not(None),
-            )
-            .order_by(JobRow.finished_at.desc())
-            .limit(history)
-        )
-        with self._tx() as session:
-            runs = [(finished - started).total_seconds() for started, finished in session.execute(query)]
-        if not runs:
+        mean = self.mean_run_seconds(job.type.value, history)
+        if mean is None:
             return None
-        mean = sum(runs) / len(runs)
         if job.status is JobStatus.RUNNING:
             elapsed = (now - job.started_at).total_seconds() if job.started_at else 0.0
             return round(max(mean - elapsed, 0.0))
         ahead = self.queue_position(job) if queue_position is None else queue_position
         return round(((ahead or 0) // max(parallelism, 1) + 1) * mean)
+
+    def mean_run_seconds(self, job_type: str, history: int = 20) -> float | None:
+        """Mean run time of the last ``history`` succeeded jobs of a type (None without any), cached for
+        RUN_MEAN_TTL_S; a success recorded through this store refreshes it at once."""
+        now = time.monotonic()
+        with self._run_means_lock:
+            cached = self._run_means.get((job_type, history))
+        if cached is not None and now - cached[0] < RUN_MEAN_TTL_S:
+            return cached[1]
+        query = (
+            select(JobRow.started_at, JobRow.finished_at)
+            .where(JobRow.type == job_type, JobRow.status == JobStatus.SUCCEEDED.value,
+                   JobRow.started_at.is_not(None))
+            .order_by(JobRow.finished_at.desc())
+            .limit(history)
+        )
+        with self._tx() as session:
+            runs = [(finished - started).total_seconds() for started, finished in session.execute(query)]
+        mean = sum(runs) / len(runs) if runs else None
+        with self._run_means_lock:
+            self._run_means[(job_type, history)] = (now, mean)
+        return mean
 
     def request_cancel(self, tenant_id: str, job_id: str, *, expected_version: int | None = None) -> Job | None:
         """Cancel a queued job at once; flag a running one for its worker to stop at the next check; leave a
@@ -491,7 +542,11 @@ class JobStore:
             self._finish(row, JobStatus.SUCCEEDED, now)
             return True
 
-        return self._change_job(job_id, change, False)
+        done = self._change_job(job_id, change, False)
+        if done:
+            with self._run_means_lock:
+                self._run_means.clear()
+        return done
 
     def fail(self, job_id: str, code: str, message: str) -> bool:
         """queued | running -> failed with a stable machine-readable ``code``. False once terminal."""
@@ -658,6 +713,8 @@ class JobStore:
 
     def _change_job(self, job_id: str, change: Callable[[JobRow, datetime], T], missing: T) -> T:
         """Run ``change`` on the locked job row in one write transaction; ``missing`` if there is no such job."""
+        with self._queue_lock:
+            self._queue = None
         with self._tx(write=True) as session:
             row = session.get(JobRow, job_id, with_for_update=True)
             return missing if row is None else change(row, self._clock())

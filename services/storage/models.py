@@ -94,6 +94,8 @@ class JobRow(Base):
         Index(None, "tenant_id", "created_at", "id"),
         # queue position, stale-job sweeps
         Index(None, "status", "created_at", "id"),
+        # active jobs per tenant (the concurrency limit of every submission)
+        Index(None, "tenant_id", "status"),
     )
 
     id: Mapped[str] = mapped_column(ID, primary_key=True)

@@ -23,11 +23,12 @@ def free_port() -> int:
 class Service:
     """``puppeteer3d serve`` (API + one worker per queue + sweeper) with the given environment."""
 
-    def __init__(self, env: dict[str, str], log_dir: Path, workers: bool = True) -> None:
+    def __init__(self, env: dict[str, str], log_dir: Path, workers: bool = True, api_processes: int = 1) -> None:
         self.port = free_port()
         self.env = {**os.environ, **env, "PYTHONUNBUFFERED": "1"}
         self.log = open(log_dir / f"serve-{self.port}.log", "wb")
-        args = [sys.executable, "-m", "api.cli", "serve", "--port", str(self.port)] + ([] if workers else ["--no-workers"])
+        args = [sys.executable, "-m", "api.cli", "serve", "--port", str(self.port),
+                "--api-processes", str(api_processes)] + ([] if workers else ["--no-workers"])
         self.proc = subprocess.Popen(args, cwd=REPO, env=self.env, stdout=self.log, stderr=subprocess.STDOUT,
                                      start_new_session=True)
         self.url = f"http://127.0.0.1:{self.port}"

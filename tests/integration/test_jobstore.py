@@ -130,7 +130,7 @@ def test_migrations_upgrade_an_empty_database(empty_database_url: str) -> None:
     try:
         with engine.connect() as connection:
             assert set(inspect(connection).get_table_names()) == {*TABLES, "alembic_version"}
-            assert connection.execute(text("SELECT version_num FROM alembic_version")).scalar_one() == "0002"
+            assert connection.execute(text("SELECT version_num FROM alembic_version")).scalar_one() == "0003"
             # The migrations create exactly the schema the ORM models describe.
             assert compare_metadata(MigrationContext.configure(connection), Base.metadata) == []
     finally:
