@@ -1,6 +1,7 @@
 """The FastAPI gateway: HTTP only — routes, auth, limits and errors; jobs run in the workers."""
 from __future__ import annotations
 
+import importlib
 import logging
 from contextlib import asynccontextmanager
 
@@ -50,6 +51,10 @@ def create_app(settings: Settings | None = None, *, backend=None, enqueue=None, 
     async def lifespan(app: FastAPI):
         # the handlers' blocking work (database, broker) runs in this many threads; more only contend for the GIL
         anyio.to_thread.current_default_thread_limiter().total_tokens = THREADPOOL_THREADS
+        # uploads are parsed before acceptance: import the mesh/video readers (trimesh, scipy: ~2 s) now rather
+        # than in the first upload
+        for module in ("services.assets.mesh_io", "services.assets.gltf_reader", "av"):
+            await run_in_threadpool(importlib.import_module, module)
         yield
 
     app = FastAPI(title="Puppeteer3D API", version="1.0.0", lifespan=lifespan,

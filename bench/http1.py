@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import time
 
 import httptools
 
@@ -29,20 +30,31 @@ class Response:
 class Client:
     """``await Client(host, port).request("GET", "/path")`` -> Response; at most ``max_connections`` open."""
 
+    # uvicorn closes a keep-alive connection after 5 s idle; one idle this long is not reused
+    MAX_IDLE_S = 3.0
+
     def __init__(self, host: str, port: int, max_connections: int = 64, timeout_s: float = 10.0) -> None:
         self.host, self.port, self.timeout_s = host, port, timeout_s
-        self._idle: list[tuple[asyncio.StreamReader, asyncio.StreamWriter]] = []
+        self._idle: list[tuple[asyncio.StreamReader, asyncio.StreamWriter, float]] = []
         self._slots = asyncio.Semaphore(max_connections)
+
+    async def _connection(self) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
+        while self._idle:
+            reader, writer, since = self._idle.pop()
+            if time.monotonic() - since < self.MAX_IDLE_S:
+                return reader, writer
+            writer.close()
+        return await asyncio.open_connection(self.host, self.port)
 
     async def request(self, method: str, path: str, body: bytes = b"", content_type: str = "application/json"):
         async with self._slots:
-            conn = self._idle.pop() if self._idle else await asyncio.open_connection(self.host, self.port)
+            conn = await self._connection()
             try:
                 resp = await asyncio.wait_for(self._exchange(conn, method, path, body, content_type), self.timeout_s)
             except BaseException:
                 conn[1].close()
                 raise
-            self._idle.append(conn)
+            self._idle.append((*conn, time.monotonic()))
             return resp
 
     async def _exchange(self, conn, method: str, path: str, body: bytes, content_type: str) -> Response:
@@ -62,6 +74,6 @@ class Client:
         return resp
 
     async def close(self) -> None:
-        for _, writer in self._idle:
+        for _, writer, _ in self._idle:
             writer.close()
         self._idle.clear()
