@@ -114,7 +114,7 @@ def _rig(args) -> int:
     from services.pipeline.rigging import rig_mesh
 
     mesh = load_mesh(args.mesh)
-    rig = rig_mesh(mesh, args.skeleton, args.skin, max_joints=args.max_joints)
+    rig = rig_mesh(mesh, args.skeleton, args.skin, max_joints=args.max_joints, decoding=args.skeleton_decoding)
     write_glb(mesh, rig, args.output, influences=args.influences)
     print(f"{args.output}: {len(mesh.vertices)} vertices, {rig.num_joints} joints")
     return 0
@@ -227,8 +227,10 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("rig", help="rig a mesh in-process (no server)")
     s.add_argument("mesh")
     s.add_argument("-o", "--output", required=True)
-    s.add_argument("--skeleton", default="auto", choices=["auto", "model", "geometric"])
-    s.add_argument("--skin", default="auto", choices=["auto", "model", "geometric"])
+    s.add_argument("--skeleton", default="auto", choices=["auto", "model", "geometric", "official"])
+    s.add_argument("--skin", default="auto", choices=["auto", "model", "geometric", "official"])
+    s.add_argument("--skeleton-decoding", default="constrained", choices=["constrained", "exact"],
+                   help="with --skeleton official: constrained (grammar mask, deterministic root) or exact (official)")
     s.add_argument("--max-joints", type=int, default=64)
     s.add_argument("--influences", type=int, default=4, choices=[4, 8])
     s.set_defaults(fn=_rig)

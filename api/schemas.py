@@ -15,9 +15,14 @@ class Strict(BaseModel):
 
 
 class RigOptions(Strict):
-    skeleton: Literal["auto", "model", "geometric"] = Field("auto", description="auto: the shipped model when installed, else geometric")
-    skin: Literal["auto", "model", "geometric"] = "auto"
-    max_joints: int = Field(64, ge=1, le=256)
+    skeleton: Literal["auto", "model", "geometric", "official"] = Field(
+        "auto", description="auto: the shipped model when it beats the geometric fallback, else geometric; official: "
+                            "the official Puppeteer weights installed in the models folder")
+    skin: Literal["auto", "model", "geometric", "official"] = "auto"
+    skeleton_decoding: Literal["constrained", "exact"] = Field(
+        "constrained", description="official skeleton weights only: constrained adds a grammar mask and a "
+                                   "deterministic root (no generation can fail); exact reproduces the official outputs")
+    max_joints: int = Field(64, ge=1, le=256, description="joint cap of our generators (the official model: up to 100)")
     influences: Literal[4, 8] = Field(4, description="skin influences per vertex in the GLB (8 adds JOINTS_1/WEIGHTS_1)")
 
 

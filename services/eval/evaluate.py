@@ -197,7 +197,14 @@ def format_table(records: list[dict], summary: dict, keys: tuple[str, ...]) -> s
 def resolve_predictor(task: str, spec: str) -> Callable:
     """'geometric' -> the geometric fallback of ``task``; 'default' -> the shipped checkpoint when one is installed
     (skeleton: the newest models/skeleton-*/model.pt, services.skeleton.predict), else the geometric fallback;
+    'official' -> the official Puppeteer weights in models/official/ (services.pipeline.rigging);
     'module.path:function' -> that callable (skeleton: mesh -> Rig; skin: (mesh, Rig) -> (V, J))."""
+    if spec == "official":
+        from services.pipeline.rigging import make_skeleton, make_weights
+
+        if task == "skeleton":
+            return lambda mesh: make_skeleton(mesh, "official")
+        return lambda mesh, rig: make_weights(mesh, rig, "official")
     if spec == "default" and task == "skeleton":
         from services.skeleton.predict import default_checkpoint, predict_default
 
@@ -218,7 +225,7 @@ def resolve_predictor(task: str, spec: str) -> Callable:
         return geometric_weights
     module, _, attr = spec.partition(":")
     if not attr:
-        raise ValueError(f"--model must be 'default', 'geometric' or 'module:function', got {spec!r}")
+        raise ValueError(f"--model must be 'default', 'geometric', 'official' or 'module:function', got {spec!r}")
     return getattr(importlib.import_module(module), attr)
 
 

@@ -1,5 +1,6 @@
 """Which skeleton / skinning method a job uses: a trained checkpoint when one is installed, else the geometric
-fallback. ``auto`` picks the best installed one."""
+fallback. ``auto`` picks the best installed one of ours; ``official`` the official Puppeteer weights a user dropped
+into ``{models_dir}/official/`` (nothing is downloaded; see models/README.md)."""
 from __future__ import annotations
 
 import json
@@ -10,10 +11,13 @@ from pathlib import Path
 from services.settings import Settings
 
 CHECKPOINT_GLOBS = {"skeleton": "skeleton-*/model.pt", "skin": "skin-*/model.pt"}
+# the official files as published (puppeteer_skeleton_w_diverse_pose.pth, puppeteer_skin_w_diverse_pose_depth1.pth
+# ...); with several of a kind, the diverse-pose one, then by name
+OFFICIAL_GLOBS = {"skeleton": "official/puppeteer_skeleton*.pth", "skin": "official/puppeteer_skin*.pth"}
 # every job submission validates its methods: the models folder is listed at most every LISTING_TTL_S per process
 # (a checkpoint dropped in is used within that)
 LISTING_TTL_S = 2.0
-_listings: dict[tuple[str, str], tuple[float, Path | None, bool]] = {}
+_listings: dict[tuple[str, str], tuple[float, Path | None, bool, Path | None]] = {}
 _listings_lock = threading.Lock()
 
 
@@ -26,6 +30,11 @@ def installed_checkpoint(kind: str, settings: Settings) -> Path | None:
     return _listing(kind, settings)[0]
 
 
+def official_checkpoint(kind: str, settings: Settings) -> Path | None:
+    """The official Puppeteer ``.pth`` of ``kind`` in ``models/official/``, or None."""
+    return _listing(kind, settings)[2]
+
+
 def preferred_by_auto(checkpoint: Path) -> bool:
     """A checkpoint is used for ``auto`` only when its ``metrics.json`` (written with the model card from our
     evaluator) says it beats the geometric fallback: ``{"auto": true, ...}``."""
@@ -33,27 +42,37 @@ def preferred_by_auto(checkpoint: Path) -> bool:
     return metrics.is_file() and bool(json.loads(metrics.read_text()).get("auto"))
 
 
-def _listing(kind: str, settings: Settings) -> tuple[Path | None, bool]:
-    """(newest checkpoint of ``kind`` or None, whether ``auto`` prefers it), cached for LISTING_TTL_S."""
+def _listing(kind: str, settings: Settings) -> tuple[Path | None, bool, Path | None]:
+    """(newest checkpoint of ours or None, whether ``auto`` prefers it, official file or None), cached for
+    LISTING_TTL_S."""
     key, now = (str(settings.models_dir), kind), time.monotonic()
     with _listings_lock:
         cached = _listings.get(key)
     if cached is not None and now - cached[0] < LISTING_TTL_S:
-        return cached[1], cached[2]
+        return cached[1:]
     root = Path(settings.models_dir)
     found = sorted(root.glob(CHECKPOINT_GLOBS[kind])) if root.is_dir() else []
     checkpoint = found[-1] if found else None
     auto = checkpoint is not None and preferred_by_auto(checkpoint)
+    official = sorted(root.glob(OFFICIAL_GLOBS[kind]), key=lambda p: ("w_diverse_pose" not in p.name, p.name)) \
+        if root.is_dir() else []
+    entry = (now, checkpoint, auto, official[0] if official else None)
     with _listings_lock:
-        _listings[key] = (now, checkpoint, auto)
-    return checkpoint, auto
+        _listings[key] = entry
+    return entry[1:]
 
 
 def resolve(kind: str, requested: str, settings: Settings) -> str:
-    """kind 'skeleton' | 'skin'; requested 'auto' | 'model' | 'geometric' -> 'model' | 'geometric'."""
+    """kind 'skeleton' | 'skin'; requested 'auto' | 'model' | 'geometric' | 'official' -> 'model' | 'geometric' |
+    'official'."""
     if requested == "geometric":
         return "geometric"
-    checkpoint, auto = _listing(kind, settings)
+    checkpoint, auto, official = _listing(kind, settings)
+    if requested == "official":
+        if official is None:
+            raise MethodUnavailable(f"no official Puppeteer {kind} checkpoint in {Path(settings.models_dir) / 'official'} "
+                                    f"(expected {OFFICIAL_GLOBS[kind].split('/')[-1]}); use 'auto' or 'geometric'")
+        return "official"
     if requested == "model":
         if checkpoint is None:
             raise MethodUnavailable(f"no {kind} checkpoint is installed in {settings.models_dir}; use 'geometric' or 'auto'")

@@ -1,6 +1,9 @@
 """Skeleton and skin weights for a mesh by the chosen method; used by the workers' stages and the in-process CLI."""
 from __future__ import annotations
 
+import functools
+from pathlib import Path
+
 import numpy as np
 
 from services.pipeline import methods
@@ -8,9 +11,34 @@ from services.rig.rig import Rig
 from services.settings import Settings
 
 
-def make_skeleton(mesh, requested: str = "auto", *, max_joints: int = 64, settings: Settings | None = None) -> Rig:
-    """mesh: trimesh.Trimesh -> Rig without weights."""
+@functools.lru_cache(maxsize=2)
+def _official_model(kind: str, path: str, mtime: float):
+    """The official network of ``path`` (490 M / 337 M parameters: loaded once per process and file version)."""
+    if kind == "skeleton":
+        from services.official.skeleton import load_official_skeleton
+
+        return load_official_skeleton(path)
+    from services.official.skinning import load_official_skin
+
+    return load_official_skin(path)
+
+
+def official_model(kind: str, settings: Settings):
+    path = methods.official_checkpoint(kind, settings)
+    return _official_model(kind, str(path), Path(path).stat().st_mtime)
+
+
+def make_skeleton(mesh, requested: str = "auto", *, max_joints: int = 64, decoding: str = "constrained",
+                  settings: Settings | None = None) -> Rig:
+    """mesh: trimesh.Trimesh -> Rig without weights. ``decoding`` (official weights only): 'constrained' adds our
+    grammar mask and deterministic root to the official greedy decoding (no generation can fail), 'exact'
+    reproduces the official outputs."""
     method = methods.resolve("skeleton", requested, settings or Settings())
+    if method == "official":
+        from services.official.skeleton import official_skeleton
+
+        model = official_model("skeleton", settings or Settings())
+        return official_skeleton(mesh, model, grammar=decoding == "constrained").validate()
     if method == "model":
         from services.skeleton.predict import predict_skeleton
 
@@ -24,6 +52,10 @@ def make_skeleton(mesh, requested: str = "auto", *, max_joints: int = 64, settin
 def make_weights(mesh, rig: Rig, requested: str = "auto", *, settings: Settings | None = None) -> np.ndarray:
     """mesh with V vertices, rig with J joints -> (V, J) float32 weights, rows summing to 1."""
     method = methods.resolve("skin", requested, settings or Settings())
+    if method == "official":
+        from services.official.skinning import official_skin_weights
+
+        return official_skin_weights(mesh, rig, official_model("skin", settings or Settings()))
     if method == "model":
         from services.skinning.predict import predict_weights
 
@@ -35,7 +67,7 @@ def make_weights(mesh, rig: Rig, requested: str = "auto", *, settings: Settings 
 
 
 def rig_mesh(mesh, skeleton: str = "auto", skin: str = "auto", *, max_joints: int = 64,
-             settings: Settings | None = None) -> Rig:
-    rig = make_skeleton(mesh, skeleton, max_joints=max_joints, settings=settings)
+             decoding: str = "constrained", settings: Settings | None = None) -> Rig:
+    rig = make_skeleton(mesh, skeleton, max_joints=max_joints, decoding=decoding, settings=settings)
     rig.weights = make_weights(mesh, rig, skin, settings=settings)
     return rig.validate(num_vertices=len(mesh.vertices))

@@ -42,7 +42,8 @@ def skeleton_stage(ctx: StageContext) -> None:
     mesh = _mesh_input(ctx)
     ctx.progress(10)
     rig = _method(make_skeleton, mesh, ctx.options.get("skeleton", "auto"),
-                  max_joints=int(ctx.options.get("max_joints", 64)), settings=ctx.settings)
+                  max_joints=int(ctx.options.get("max_joints", 64)),
+                  decoding=ctx.options.get("skeleton_decoding", "constrained"), settings=ctx.settings)
     ctx.progress(90)
     ctx.put_output("skeleton.txt", "skeleton", "text/plain", format_rignet(rig).encode())
 

@@ -40,6 +40,10 @@ def test_bad_job_requests(harness):
     assert_problem(rig_job(harness, mesh["id"], options={"max_joints": 0}), 422, "validation_error")
     assert_problem(rig_job(harness, mesh["id"], options={"colour": "red"}), 422, "validation_error")
     assert_problem(rig_job(harness, mesh["id"], options={"skeleton": "model"}), 422, "model_unavailable")
+    missing = rig_job(harness, mesh["id"], options={"skin": "official"})
+    assert_problem(missing, 422, "model_unavailable")
+    assert "puppeteer_skin" in missing.json()["detail"]  # says which file to install
+    assert_problem(rig_job(harness, mesh["id"], options={"skeleton_decoding": "sloppy"}), 422, "validation_error")
     assert_problem(c.post("/v1/jobs", content=b"{not json", headers={"content-type": "application/json"}),
                    422, "validation_error")
     assert_problem(c.post("/v1/jobs", json={"type": "animate", "inputs": {"rig": mesh["id"], "video": video["id"]}}),
