@@ -9,7 +9,6 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
@@ -20,6 +19,7 @@ def _serve(args) -> int:
     import uvicorn
 
     from api.app import create_app
+    from api.process_groups import stop_groups
     from services.pipeline.backend import open_backend
     from services.settings import Settings
     from workers.sweeper import run_forever
@@ -63,7 +63,7 @@ def _serve(args) -> int:
             uvicorn.run(create_app(settings, backend=backend), host=args.host, port=args.port, log_level="warning")
     finally:
         stop.set()
-        _stop_workers(workers, grace_s=WORKER_SHUTDOWN_S)
+        stop_groups(workers, grace_s=WORKER_SHUTDOWN_S)
     return 0
 
 
@@ -72,21 +72,6 @@ def _die_with_parent() -> None:
     import ctypes
 
     ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-
-
-def _stop_workers(workers: list[subprocess.Popen], grace_s: float) -> None:
-    """Warm shutdown (SIGTERM: finish or requeue the current task) within ``grace_s``, then SIGKILL the group;
-    acks_late puts a killed task back on the queue."""
-    for w in workers:
-        if w.poll() is None:
-            os.killpg(w.pid, signal.SIGTERM)
-    deadline = time.monotonic() + grace_s
-    for w in workers:
-        try:
-            w.wait(timeout=max(0.1, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            os.killpg(w.pid, signal.SIGKILL)
-            w.wait()
 
 
 def _worker(args) -> int:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -12,6 +11,8 @@ import time
 from pathlib import Path
 
 import httpx
+
+from api.process_groups import stop_groups
 
 REPO = Path(__file__).resolve().parent.parent
 EXAMPLE_MESH = REPO / "examples" / "fish" / "fish.glb"
@@ -103,9 +104,4 @@ def run_demo(out_dir: Path) -> int:
             print(f"  {p}")
         return 0
     finally:
-        os.killpg(proc.pid, signal.SIGTERM)  # serve stops its workers within its own grace period
-        try:
-            proc.wait(timeout=60)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+        stop_groups([proc], grace_s=60)  # serve stops its workers within its own grace period

@@ -7,7 +7,6 @@ even a step that ran but was not yet recorded is answered by the server's stored
 """
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import os

@@ -19,9 +19,10 @@ import pytest
 import redis as redis_lib
 from sqlalchemy.engine import make_url
 
+from api.process_groups import stop_groups
 from tests.e2e.service import REPO, free_port
 from tests.reliability.netfault import FlakyProxy
-from tests.storage_servers import POSTGRES_ADMIN_URL, S3_CREDENTIALS
+from tests.storage_servers import S3_CREDENTIALS
 
 FISH = REPO / "examples" / "fish" / "fish.glb"
 TERMINAL = ("succeeded", "failed", "cancelled")
@@ -112,13 +113,8 @@ class Stack:
 
     def stop_worker(self, queue: str, sig=signal.SIGTERM) -> None:
         proc = self.workers.pop(queue, None)
-        if proc and proc.poll() is None:
-            os.killpg(proc.pid, sig)
-            try:
-                proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
+        if proc:
+            stop_groups([proc], grace_s=20, sig=sig)
 
     def upload_fish(self) -> str:
         r = self.client.post("/v1/uploads", files={"file": ("fish.glb", FISH.read_bytes())})
@@ -163,13 +159,7 @@ class Stack:
         for q in list(self.workers):
             self.stop_worker(q)
         self.client.close()
-        if self.api.poll() is None:
-            os.killpg(self.api.pid, signal.SIGTERM)
-            try:
-                self.api.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.api.pid, signal.SIGKILL)
-                self.api.wait()
+        stop_groups([self.api], grace_s=20)
         self.api_log.close()
         self.redis.stop()
         self.db_proxy.close()
