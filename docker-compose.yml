@@ -47,7 +47,8 @@ services:
 
   api:
     build: {<<: *app-build, dockerfile: docker/Dockerfile.api}
-    environment: *app-env
+    # one HTTP server process per core (the rate limit is shared through Redis)
+    environment: {<<: *app-env, P3D_API_PROCESSES: "2"}
     ports: ["8000:8000"]
     depends_on: *app-depends
 
