@@ -18,6 +18,7 @@ from api.routes.viewer import viewer_url
 from api.urls import JOBS_PREFIX, job_url
 from api.schemas import OPTIONS_MODEL, Job, JobCreate, JobList
 from services.pipeline import flow, methods
+from services.storage.errors import ActiveJobLimit
 
 router = APIRouter(prefix=JOBS_PREFIX, tags=["jobs"])
 log = logging.getLogger("puppeteer3d.api")
@@ -126,21 +127,21 @@ async def _create_job(request: Request, spec: JobCreate, tenant_id: str, be) -> 
         inputs = _check_inputs(be, tenant_id, spec)
         options = _check_options(be, spec)
         limit = be.settings.limits.active_jobs_per_tenant
-        if be.store.count_active_jobs(tenant_id) >= limit:
-            raise Problem("too_many_active_jobs", f"at most {limit} queued or running jobs per tenant",
-                          headers={"Retry-After": "30"})
         expires = datetime.now(timezone.utc) + timedelta(seconds=be.settings.limits.job_retention_s)
-        job = be.store.create_job(tenant_id, spec.type, inputs, options,
-                                  max_attempts=be.settings.limits.max_attempts, expires_at=expires)
+        try:
+            job = be.store.create_job(tenant_id, spec.type, inputs, options, max_attempts=be.settings.limits.max_attempts,
+                                      expires_at=expires, max_active=limit)
+        except ActiveJobLimit as exc:
+            raise Problem("too_many_active_jobs", str(exc), headers={"Retry-After": "30"}) from None
+        # The row is durable before the message is sent; if the broker is down the sweeper enqueues it later, so
+        # a broker outage must not turn an accepted job into an error (the client would retry: a duplicate).
+        try:
+            request.app.state.enqueue(job.id, flow.first_stage(job.type))
+        except Exception as exc:  # any broker failure: kombu/redis raise many types
+            log.warning("could not enqueue job %s (%s); the sweeper will", job.id, type(exc).__name__)
         return job, queue_state(be, job)
 
     job, state = await run_in_threadpool(accept)
-    # The row is durable before the message is sent; if the broker is down the sweeper enqueues it later, so a
-    # broker outage must not turn an accepted job into an error (the client would retry and create a duplicate).
-    try:
-        await run_in_threadpool(request.app.state.enqueue, job.id, flow.first_stage(job.type))
-    except Exception as exc:  # any broker failure: kombu/redis raise many types
-        log.warning("could not enqueue job %s (%s); the sweeper will", job.id, type(exc).__name__)
     body = job_body(request, be, job, state)
     return 202, body, {"Location": f"/v1/jobs/{job.id}", "Retry-After": str(POLL_SECONDS), "ETag": _etag(body)}
 

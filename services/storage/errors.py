@@ -43,3 +43,11 @@ class VersionMismatch(StorageError):
     def __init__(self, current_version: int) -> None:
         super().__init__(f"job is at version {current_version}")
         self.current_version = current_version
+
+
+class ActiveJobLimit(StorageError):
+    """The tenant already has as many queued or running jobs as it may."""
+
+    def __init__(self, limit: int) -> None:
+        super().__init__(f"at most {limit} queued or running jobs per tenant")
+        self.limit = limit

@@ -36,7 +36,7 @@ from services.storage import page_tokens
 from services.storage.api_keys import display_prefix, generate_key, hash_key
 from services.storage.clock import Clock, utc_now
 from services.storage.db import db_errors, make_engine, writer
-from services.storage.errors import VersionMismatch
+from services.storage.errors import ActiveJobLimit, VersionMismatch
 from services.storage.filenames import sanitize_filename
 from services.storage.ids import new_id
 from services.storage.models import DONE, IN_FLIGHT, ApiKeyRow, IdempotencyKeyRow, JobRow, TenantRow, UploadRow
@@ -226,9 +226,12 @@ class JobStore:
         *,
         max_attempts: int = 3,
         expires_at: datetime,
+        max_active: int | None = None,
     ) -> Job:
         """A queued job. ``expires_at`` is when its record and outputs may go; a job that ends later keeps them
-        for as long again after it ends (its retention counts from the end at the latest)."""
+        for as long again after it ends (its retention counts from the end at the latest). With ``max_active``,
+        raises ActiveJobLimit instead when the tenant already has that many queued or running jobs (checked in
+        the same write transaction; on SQLite writers are serialised, so the limit is exact there)."""
         now = self._clock()
         if max_attempts < 1 or expires_at <= now:
             raise ValueError("max_attempts must be >= 1 and expires_at in the future")
@@ -257,6 +260,8 @@ class JobStore:
             version=1,
         )
         with self._tx(write=True) as session:
+            if max_active is not None and session.scalar(self._active_count(tenant_id)) >= max_active:
+                raise ActiveJobLimit(max_active)
             session.add(row)
         with self._queue_lock:
             if self._queue is not None:
@@ -317,11 +322,14 @@ class JobStore:
 
     def count_active_jobs(self, tenant_id: str) -> int:
         """Queued plus running jobs of the tenant, for concurrency limits."""
-        query = select(func.count()).where(
+        with self._tx() as session:
+            return int(session.scalar(self._active_count(tenant_id)) or 0)
+
+    @staticmethod
+    def _active_count(tenant_id: str):
+        return select(func.count()).where(
             JobRow.tenant_id == tenant_id, JobRow.status.in_([s.value for s in ACTIVE_STATUSES])
         )
-        with self._tx() as session:
-            return int(session.scalar(query) or 0)
 
     def queue_position(self, job: Job, max_age_s: float = 0.0) -> int | None:
         """How many queued jobs, of any tenant, were created before this one; None unless it is queued. With

@@ -16,7 +16,7 @@ from alembic.migration import MigrationContext
 from sqlalchemy import inspect, text
 
 from services.storage.db import make_engine
-from services.storage.errors import InvalidPageToken, StorageUnavailable, VersionMismatch
+from services.storage.errors import ActiveJobLimit, InvalidPageToken, StorageUnavailable, VersionMismatch
 from services.storage.ids import new_id
 from services.storage.jobstore import ATTEMPTS_EXHAUSTED, JobStore
 from services.storage.migrate import upgrade
@@ -210,6 +210,18 @@ def test_jobs_are_tenant_scoped(store: JobStore) -> None:
     assert store.request_cancel(other.id, mine.id) is None
     assert job(store, mine.id).status is JobStatus.QUEUED
     assert store.count_active_jobs(tenant.id) == 1
+
+
+def test_active_job_limit_is_checked_with_the_insert(store: JobStore) -> None:
+    tenant, other = store.create_tenant("a"), store.create_tenant("b")
+    first = store.create_job(tenant.id, "rig", expires_at=T0 + RETENTION, max_active=2)
+    store.create_job(tenant.id, "rig", expires_at=T0 + RETENTION, max_active=2)
+    with pytest.raises(ActiveJobLimit):
+        store.create_job(tenant.id, "rig", expires_at=T0 + RETENTION, max_active=2)
+    assert store.count_active_jobs(tenant.id) == 2  # nothing was written
+    store.create_job(other.id, "rig", expires_at=T0 + RETENTION, max_active=2)  # per tenant
+    store.request_cancel(tenant.id, first.id)  # a finished job frees its place
+    store.create_job(tenant.id, "rig", expires_at=T0 + RETENTION, max_active=2)
 
 
 def test_rig_job_lifecycle(store: JobStore, clock: FakeClock) -> None:
