@@ -37,6 +37,7 @@ def test_corpus_item(report, item):
         name = res["filename"]
         assert name and "/" not in name and "\\" not in name and name not in (".", "..") and "\x00" not in name
         assert len(name.encode()) <= 255 and name == sanitize_filename(name)
+        assert not set(name) & set("\u061c\u200e\u200f\u202a\u202b\u202c\u202d\u202e\u2066\u2067\u2068\u2069")
     if "job" in res:
         job = res["job"]
         assert job["status"] in ("succeeded", "failed"), job
