@@ -20,6 +20,7 @@ CODES = {
     "glb_unsupported": "a glTF feature we do not read",
     "glb_no_skin": "the glTF file has no skinned mesh",
     "rig_invalid": "a rig file or rig record that breaks the format or the Rig invariants",
+    "archive_invalid": "a zip upload that is unsafe, broken, or does not hold exactly one model file",
 }
 
 
