@@ -175,3 +175,94 @@ def pack_glb(header: dict, binary: bytes = b"") -> bytes:
     if binary:
         chunks += struct.pack("<II", len(binary), 0x004E4942) + binary
     return b"glTF" + struct.pack("<II", 2, 12 + len(chunks)) + chunks
+
+
+MULTI_MATERIAL_RGBA = [(0.8, 0.05, 0.05, 1.0), (0.05, 0.05, 0.8, 1.0)]  # factors of the first two primitives
+MULTI_MATERIAL_TEXEL = (20, 200, 40, 255)  # the third primitive's 4x4 texture
+MULTI_MATERIAL_COLOUR = (230, 210, 20, 255)  # the fourth primitive's COLOR_0 (it has no material)
+
+
+def multi_material_glb() -> bytes:
+    """A GLB with one mesh of four unit quads side by side along x (4 vertices, 2 faces each), one primitive each:
+    0 and 1 with the base colour factors :data:`MULTI_MATERIAL_RGBA`, 2 with a 4x4 PNG base-colour texture
+    (:data:`MULTI_MATERIAL_TEXEL`, TEXCOORD_0), 3 with vertex colours :data:`MULTI_MATERIAL_COLOUR` and no material."""
+    import io
+
+    from PIL import Image
+
+    blob, views, accessors, primitives = bytearray(), [], [], []
+
+    def add(data: bytes, accessor: dict | None = None) -> int:
+        blob.extend(b"\0" * (-len(blob) % 4))
+        views.append({"buffer": 0, "byteOffset": len(blob), "byteLength": len(data)})
+        blob.extend(data)
+        if accessor is None:
+            return len(views) - 1
+        accessors.append({"bufferView": len(views) - 1, **accessor})
+        return len(accessors) - 1
+
+    quad = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], np.float32)
+    faces = np.array([0, 1, 2, 0, 2, 3], np.uint16)
+    for k in range(4):
+        pos = quad + np.array([1.5 * k, 0, 0], np.float32)
+        attrs = {"POSITION": add(pos.tobytes(), {"componentType": 5126, "count": 4, "type": "VEC3",
+                                                 "min": pos.min(0).tolist(), "max": pos.max(0).tolist()})}
+        if k == 2:
+            uv = np.array([[0, 1], [1, 1], [1, 0], [0, 0]], np.float32)
+            attrs["TEXCOORD_0"] = add(uv.tobytes(), {"componentType": 5126, "count": 4, "type": "VEC2"})
+        if k == 3:
+            rgba = np.tile(np.array(MULTI_MATERIAL_COLOUR, np.uint8), (4, 1))
+            attrs["COLOR_0"] = add(rgba.tobytes(), {"componentType": 5121, "normalized": True, "count": 4,
+                                                    "type": "VEC4"})
+        prim = {"attributes": attrs, "indices": add(faces.tobytes(), {"componentType": 5123, "count": 6,
+                                                                      "type": "SCALAR"})}
+        if k < 3:
+            prim["material"] = k
+        primitives.append(prim)
+    png = io.BytesIO()
+    Image.fromarray(np.tile(np.array(MULTI_MATERIAL_TEXEL, np.uint8), (4, 4, 1))).save(png, format="PNG")
+    image_view = add(png.getvalue())
+    header = {
+        "asset": {"version": "2.0"},
+        "scene": 0, "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0, "name": "quads"}],
+        "meshes": [{"name": "quads", "primitives": primitives}],
+        "materials": [
+            {"name": "red", "pbrMetallicRoughness": {"baseColorFactor": list(MULTI_MATERIAL_RGBA[0]),
+                                                     "metallicFactor": 0.0}},
+            {"name": "blue", "pbrMetallicRoughness": {"baseColorFactor": list(MULTI_MATERIAL_RGBA[1]),
+                                                      "metallicFactor": 0.0}},
+            {"name": "textured", "pbrMetallicRoughness": {"baseColorTexture": {"index": 0}, "metallicFactor": 0.0}},
+        ],
+        "textures": [{"source": 0, "sampler": 0}], "samplers": [{}],
+        "images": [{"bufferView": image_view, "mimeType": "image/png"}],
+        "accessors": accessors, "bufferViews": views, "buffers": [{"byteLength": len(blob) + (-len(blob) % 4)}],
+    }
+    return pack_glb(header, bytes(blob))
+
+
+def primitive_looks(gltf: gl.GLTF2, decimals: int = 2, sort: bool = True) -> list[tuple]:
+    """Per primitive of every mesh (sorted, or in file order with ``sort=False``): (base colour RGBA =
+    baseColorFactor times the first COLOR_0 value, rounded to ``decimals``; RGBA of the base-colour texture's first
+    texel or None; number of triangles) — what the primitive looks like."""
+    import io
+
+    from PIL import Image
+
+    looks = []
+    for mesh in gltf.meshes:
+        for p in mesh.primitives:
+            pbr = gltf.materials[p.material].pbrMetallicRoughness if p.material is not None else None
+            rgba = np.array(pbr.baseColorFactor if pbr and pbr.baseColorFactor else [1.0] * 4, np.float64)
+            if p.attributes.COLOR_0 is not None:
+                acc = gltf.accessors[p.attributes.COLOR_0]
+                colour = accessor_data(gltf, p.attributes.COLOR_0)[0].astype(np.float64)
+                colour = colour / np.iinfo(_DTYPES[acc.componentType]).max if acc.normalized else colour
+                rgba[:len(colour)] *= colour
+            texel = None
+            if pbr and pbr.baseColorTexture is not None:
+                image = gltf.images[gltf.textures[pbr.baseColorTexture.index].source]
+                texel = tuple(Image.open(io.BytesIO(view_bytes(gltf, image.bufferView))).convert("RGBA")
+                              .getpixel((0, 0)))
+            triangles = gltf.accessors[p.indices].count // 3
+            looks.append((tuple(float(c) for c in np.round(rgba, decimals)), texel, triangles))
+    return sorted(looks, key=repr) if sort else looks

@@ -37,7 +37,7 @@ def render_frames(mesh: trimesh.Trimesh, posed: np.ndarray, camera: Camera,
         for i, X in enumerate(posed):
             m = mesh.copy()
             m.vertices = np.asarray(X, dtype=np.float64)
-            pm = preview.pyrender.Mesh.from_trimesh(m, smooth=True)
+            pm = preview.pyrender_mesh(m, smooth=True)  # one primitive per material
             for primitive in pm.primitives:  # fins and leaves are often single planes: draw both sides
                 primitive.material.doubleSided = True
             color, depth = preview._render(renderer, [pm], cam, W, H)

@@ -5,7 +5,8 @@ Layout of every file written here (the export rules of shared/reference/service_
   with its rest local translation and no rotation or scale; node 1 (the Rig root) is the other scene root and the
   skin's ``skeleton``;
 - one mesh with one primitive per material; the primitives share the vertex attributes POSITION (with min/max),
-  NORMAL, TEXCOORD_0 and COLOR_0 where the input has them, and JOINTS_n/WEIGHTS_n (four influences per set);
+  NORMAL, TEXCOORD_0 and COLOR_0 where the input has them (TEXCOORD_0 only on textured primitives when some are),
+  and JOINTS_n/WEIGHTS_n (four influences per set);
 - inverse bind matrices are T(-joint position), since rest rotations are identity;
 - with a Motion, one animation: a LINEAR rotation channel for every joint and a translation channel for the root
   (rest position + root displacement), keyed at ``t / fps``;
@@ -225,6 +226,13 @@ def _surface(mesh: trimesh.Trimesh) -> tuple[np.ndarray | None, np.ndarray | Non
     return uv, colors, parts
 
 
+def _base_texture(material):
+    """The base-colour image of a trimesh material (None for none, or for no material)."""
+    if isinstance(material, SimpleMaterial):
+        return material.image
+    return getattr(material, "baseColorTexture", None)
+
+
 def _unit_normals(mesh: trimesh.Trimesh) -> np.ndarray:
     """(V, 3) float32 unit vertex normals; vertices without one (unreferenced, degenerate) get +Y."""
     n = np.asarray(mesh.vertex_normals, dtype=np.float64)
@@ -312,10 +320,14 @@ def encode_glb(
 
     index_dtype = np.uint16 if V <= 65535 else np.uint32
     primitives = []
+    # when some primitives sample a texture, only they get the (shared) UVs: the validator reports TEXCOORD_0 on an
+    # untextured primitive of a multi-material mesh as an unused object
+    sampled = {id(m) for m, _ in parts if _base_texture(m) is not None}
     for material, faces in parts:
+        own = {k: v for k, v in attrs.items() if k != "TEXCOORD_0" or not sampled or id(material) in sampled}
         primitives.append(
             gl.Primitive(
-                attributes=gl.Attributes(**attrs),
+                attributes=gl.Attributes(**own),
                 indices=b.accessor(faces.reshape(-1).astype(index_dtype), gl.ELEMENT_ARRAY_BUFFER),
                 material=b.material(material, textured=uv is not None),
                 mode=gl.TRIANGLES,

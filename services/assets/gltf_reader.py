@@ -27,6 +27,11 @@ Policies (each leaves a line in ``SkinnedAsset.notes`` when it fires):
   ordered breadth-first from the root (skins may list children first). IK/pole helpers are kept here;
   :func:`services.rig.prune.prune_helper_joints` drops them.
 - only triangle primitives (modes 4, 5, 6) are read; morph targets are ignored (base shape).
+- **materials**: every primitive keeps its own material (:func:`services.assets.visuals.merge_meshes`): several
+  give a ``MultiMaterial`` with ``face_materials``, a primitive without a material gets a plain one (of its mean
+  vertex colour when it has COLOR_0); a file without any material keeps its vertex colours as ``ColorVisuals``.
+  Primitives of one mesh that share their POSITION accessor (one per material, as glb_writer writes them) are one
+  part, so their vertices are read once.
 - Draco-compressed primitives (``KHR_draco_mesh_compression``) are decoded with DracoPy.
 
 :func:`skinning_to_motion` turns a clip into a :class:`Motion`; it is exact when only rotations and the root's
@@ -48,9 +53,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import trimesh
+from trimesh.visual.material import MultiMaterial
 from scipy.spatial.transform import Rotation
 
 from services.assets.errors import AssetError
+from services.assets.visuals import default_material, merge_meshes
 from services.rig.motion import Motion
 from services.rig.rig import Rig, RigError
 
@@ -507,14 +514,14 @@ def _skin_weights(arrays: dict[str, np.ndarray], skin_joints: list[int], columns
 class _Part:
     """One primitive on its way into the merged mesh: vertices (n, 3) and normals (n, 3) already in the rest
     frame, faces (f, 3) local to the part, uv (n, 2), RGBA uint8 colors (n, 4) (used without a material),
-    glTF material index, weights (n, J); the optional ones may be None."""
+    glTF material index per face (f,) (-1: none), weights (n, J); the optional ones may be None."""
 
     vertices: np.ndarray
     faces: np.ndarray
     normals: np.ndarray | None
     uv: np.ndarray | None
     colors: np.ndarray | None
-    material: int | None
+    material: np.ndarray
     weights: np.ndarray
 
 
@@ -556,22 +563,55 @@ def _normals_through(m: np.ndarray, normals: np.ndarray) -> np.ndarray:
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
+def _material(doc: _Document, prim: dict) -> int:
+    """A primitive's checked material index, -1 for none."""
+    material = prim.get("material")
+    if material is None:
+        return -1
+    doc.get("materials", material)
+    return material
+
+
 def _mesh_primitives(doc: _Document, node_index: int) -> list[dict[str, np.ndarray]]:
-    """Triangle primitives of a node's mesh (attribute arrays, ``faces``, ``material`` index or -1)."""
+    """Triangle primitives of a node's mesh (attribute arrays, ``faces``, per-face ``material`` index or -1);
+    primitives sharing their POSITION accessor (and agreeing on their other attributes) come as one entry."""
     node = doc.get("nodes", node_index)
     mesh = doc.get("meshes", node["mesh"])
     prims = mesh.get("primitives", [])
     if not isinstance(prims, list):
         raise _bad("glb_corrupt", f"mesh {node['mesh']} primitives is not a list")
-    out = []
+    out, groups = [], []  # groups: (attribute accessors read so far, arrays) of parts that may take more faces
     for k, prim in enumerate(prims):
-        arrays = _primitive(doc, prim, f"mesh {node['mesh']} primitive {k}")
+        where = f"mesh {node['mesh']} primitive {k}"
+        # primitives that use the same POSITION accessor (and no other accessor for an attribute they both have),
+        # as glb_writer writes one per material, are one part: its vertices are read once, its faces keep materials
+        attrs = prim.get("attributes") if isinstance(prim, dict) else None
+        groupable = isinstance(attrs, dict) and "extensions" not in prim and prim.get("mode", 4) in (4, 5, 6)
+        group = next((g for g in groups if groupable and g[0].get("POSITION") == attrs.get("POSITION")
+                      and all(g[0].get(a, acc) == acc for a, acc in attrs.items())), None)
+        if group is not None:
+            known, arrays = group
+            n = len(arrays["POSITION"])
+            for name, acc in attrs.items():
+                if name not in known:
+                    arrays[name] = doc.accessor(acc)
+                    known[name] = acc
+                    if len(arrays[name]) != n:
+                        raise _bad("glb_corrupt", f"{where} attribute {name} has {len(arrays[name])} items for {n}"
+                                   " positions")
+            idx = doc.accessor(prim["indices"])[:, 0] if "indices" in prim else np.arange(n, dtype=np.int64)
+            faces = _triangles(prim.get("mode", 4), idx.astype(np.int64))
+            if len(faces) and (faces.min() < 0 or faces.max() >= n):
+                raise _bad("glb_index_out_of_range", f"{where} indices reach vertex {int(faces.max())} of {n}")
+            arrays["faces"] = np.concatenate([arrays["faces"], faces])
+            arrays["material"] = np.concatenate([arrays["material"], np.full(len(faces), _material(doc, prim))])
+            continue
+        arrays = _primitive(doc, prim, where)
         if arrays is not None:
-            material = prim.get("material")
-            if material is not None:
-                doc.get("materials", material)
-            arrays["material"] = np.array(-1 if material is None else material)
+            arrays["material"] = np.full(len(arrays["faces"]), _material(doc, prim), np.int64)
             out.append(arrays)
+            if groupable:
+                groups.append((dict(attrs), arrays))
     return out
 
 
@@ -585,10 +625,9 @@ def _part(arrays: dict[str, np.ndarray], rest: np.ndarray, weights: np.ndarray) 
         colors = np.column_stack([colors, np.full(len(colors), 255, np.uint8)]) if colors.shape[1] == 3 else colors
     else:
         colors = None
-    material = int(arrays["material"])
     return _Part(_transform(rest, arrays["POSITION"]), arrays["faces"],
                  None if normals is None or normals.shape[1] != 3 else _normals_through(rest, normals),
-                 None if uv is None or uv.shape[1] != 2 else uv, colors, None if material < 0 else material, weights)
+                 None if uv is None or uv.shape[1] != 2 else uv, colors, arrays["material"], weights)
 
 
 def _rig_tree(tree: _Tree, joint_nodes: list[int], notes: list[str]) -> tuple[np.ndarray, int | None]:
@@ -660,18 +699,31 @@ def _materials(doc: _Document, base_dir: str | None) -> list:
 
 
 def _merge(doc: _Document, parts: list[_Part], base_dir: str | None) -> tuple[trimesh.Trimesh, np.ndarray]:
-    """One Trimesh of all parts (vertices in part order) and the stacked (V, J) raw weights."""
+    """One Trimesh of all parts (vertices in part order) and the stacked (V, J) raw weights. Parts keep their own
+    material (see :func:`services.assets.visuals.merge_meshes`): several materials give a ``MultiMaterial`` with
+    ``face_materials``; a part with vertex colours but no material gets a plain material of its mean colour when
+    other parts have materials, and without any material the colours stay ``ColorVisuals``."""
     if not parts:
         raise _bad("mesh_empty", "the glTF file has no triangle primitives to read")
-    materials = _materials(doc, base_dir) if any(p.material is not None for p in parts) else []
+    materials = _materials(doc, base_dir) if any((p.material >= 0).any() for p in parts) else []
+    plain = None
     meshes = []
     for p in parts:
         visual = None if p.colors is None else trimesh.visual.ColorVisuals(vertex_colors=p.colors)
-        if p.material is not None and p.material < len(materials):
+        fm = np.where(p.material < len(materials), p.material, -1)  # materials that failed to parse: none
+        used = np.unique(fm)
+        if (used >= 0).any():
             uv = None if p.uv is None else np.column_stack([p.uv[:, 0], 1.0 - p.uv[:, 1]])  # glTF v points down
-            visual = trimesh.visual.TextureVisuals(uv=uv, material=materials[p.material])
+            if len(used) == 1:
+                visual = trimesh.visual.TextureVisuals(uv=uv, material=materials[used[0]])
+            else:  # primitives sharing their vertices, with different materials
+                if plain is None and used[0] < 0:
+                    plain = default_material()
+                chosen = [plain if m < 0 else materials[m] for m in used]
+                visual = trimesh.visual.TextureVisuals(uv=uv, material=MultiMaterial(chosen),
+                                                       face_materials=np.searchsorted(used, fm))
         meshes.append(trimesh.Trimesh(p.vertices, p.faces, vertex_normals=p.normals, visual=visual, process=False))
-    mesh = meshes[0] if len(meshes) == 1 else trimesh.util.concatenate(meshes)
+    mesh = merge_meshes(meshes)  # one material per primitive kept (a MultiMaterial when they differ)
     weights = np.concatenate([p.weights for p in parts])
     if len(mesh.vertices) == 0:
         raise _bad("mesh_empty", "the glTF meshes have no vertices")

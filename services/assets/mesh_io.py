@@ -17,6 +17,7 @@ import trimesh
 
 from services.assets.errors import AssetError
 from services.assets.gltf_reader import read_mesh, split_gltf
+from services.assets.visuals import merge_meshes
 
 FORMATS = ("glb", "gltf", "obj", "ply", "stl")
 _HEAD = 1 << 20  # bytes looked at when sniffing text formats
@@ -77,8 +78,12 @@ def count_elements(data: bytes, fmt: str) -> tuple[int, int] | None:
         vertices = faces = 0
         try:
             for mesh in header.get("meshes", []):
+                counted = set()  # a mesh's primitives with one POSITION accessor (one per material) share vertices
                 for prim in mesh.get("primitives", []):
-                    vertices += int(accessors[prim["attributes"]["POSITION"]]["count"])
+                    position = prim["attributes"]["POSITION"]
+                    if position not in counted:
+                        vertices += int(accessors[position]["count"])
+                        counted.add(position)
                     if prim.get("mode", 4) == 4 and "indices" in prim:
                         faces += int(accessors[prim["indices"]]["count"]) // 3
         except (KeyError, IndexError) as e:
@@ -155,13 +160,17 @@ def load_mesh(source: str | os.PathLike | bytes, file_type: str | None = None, *
 
 
 def _load_with_trimesh(data: bytes, fmt: str, path: str | None, what: str, keep_vertex_order: bool):
-    """OBJ/PLY/STL through trimesh: the scene's triangle meshes merged (transforms applied), or None."""
+    """OBJ/PLY/STL through trimesh: the scene's triangle meshes merged (transforms applied; each keeps its material,
+    see :func:`services.assets.visuals.merge_meshes`), or None."""
     resolver = trimesh.resolvers.FilePathResolver(path) if path else None
     try:
         loaded = trimesh.load(io.BytesIO(data), file_type=fmt, resolver=resolver, force="scene", process=False,
                               maintain_order=keep_vertex_order)
         meshes = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh) and len(g.faces)]
-        mesh = meshes[0] if len(meshes) == 1 else trimesh.util.concatenate(meshes) if meshes else None
+        # one material per part, not trimesh's packed one; with maintain_order every part holds all the OBJ vertices
+        shared = keep_vertex_order and len(meshes) > 1 and all(
+            np.array_equal(m.vertices, meshes[0].vertices) for m in meshes[1:])
+        mesh = merge_meshes(meshes, shared_vertices=shared) if meshes else None
     except Exception as e:  # trimesh raises anything from IndexError to struct.error on broken files
         raise AssetError("mesh_unreadable", f"{what} could not be read as {fmt}: {type(e).__name__}: {e}") from None
     return mesh

@@ -19,6 +19,7 @@ if not hasattr(np, "infty"):
     np.infty = np.inf  # pyrender 0.1.45 still uses the alias numpy 2 removed
 import pyrender  # noqa: E402
 import trimesh  # noqa: E402
+from trimesh.visual.material import MultiMaterial  # noqa: E402
 from PIL import Image  # noqa: E402
 
 from services.assets.cameras import PRESETS, Camera, camera_frame, preset  # noqa: E402
@@ -40,6 +41,21 @@ def _normalised(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     out = mesh.copy()
     out.vertices = camera_frame(mesh.vertices).apply(mesh.vertices)
     return out
+
+
+def pyrender_mesh(mesh: trimesh.Trimesh, smooth: bool = True) -> pyrender.Mesh:
+    """``pyrender.Mesh.from_trimesh``, but a ``MultiMaterial`` mesh (which pyrender does not understand) becomes one
+    primitive per material, each over all the vertices (normals of the whole mesh, so seams stay smooth)."""
+    visual = mesh.visual
+    material = getattr(visual, "material", None)
+    if not isinstance(material, MultiMaterial) or visual.face_materials is None:
+        return pyrender.Mesh.from_trimesh(mesh, smooth=smooth)
+    fm = np.asarray(visual.face_materials, dtype=np.int64)
+    normals = mesh.vertex_normals if smooth else None
+    parts = [trimesh.Trimesh(mesh.vertices, mesh.faces[fm == i], vertex_normals=normals, process=False,
+                             visual=trimesh.visual.TextureVisuals(uv=visual.uv, material=material.materials[i]))
+             for i in np.unique(fm)]
+    return pyrender.Mesh.from_trimesh(parts, smooth=smooth)
 
 
 def _pyrender_camera(camera: Camera, width: int, height: int) -> pyrender.IntrinsicsCamera:
@@ -67,7 +83,7 @@ def render_first_frames(
     """Textured renders of the (normalised) mesh: {camera name: (H, W, 3) uint8}; ``size`` is (W, H);
     ``cameras`` are preset names or Camera objects (default: all eight presets)."""
     width, height = size
-    meshes = [pyrender.Mesh.from_trimesh(_normalised(mesh), smooth=True)]
+    meshes = [pyrender_mesh(_normalised(mesh), smooth=True)]
     renderer = pyrender.OffscreenRenderer(width, height)
     try:
         return {c.name: _render(renderer, meshes, c, width, height)[0] for c in _cameras(cameras)}
@@ -104,7 +120,7 @@ def render_rig_preview(
     ``occluded_alpha``); ``rig.joints`` are in the mesh's frame. Returns {camera name: (H, W, 3) uint8}."""
     width, height = size
     joints = camera_frame(mesh.vertices).apply(rig.joints)
-    surface = [pyrender.Mesh.from_trimesh(_normalised(mesh), smooth=True)]
+    surface = [pyrender_mesh(_normalised(mesh), smooth=True)]
     skeleton = _skeleton_meshes(joints, rig)
     renderer = pyrender.OffscreenRenderer(width, height)
     out = {}

@@ -391,3 +391,43 @@ def test_artist_clip_round_trips_through_gltf_reader():
     assert back.clips[0].name == motion.name and S.shape[0] == motion.num_frames
     np.testing.assert_allclose(S[..., :3, :3], R.numpy(), atol=1e-5)
     np.testing.assert_allclose(S[..., :3, 3], t.numpy(), atol=1e-5 * float(np.ptp(src.rig.joints, 0).max()))
+
+
+def test_multi_material_files_round_trip_with_their_rig():
+    """A file of four primitives (two base colours, a texture, vertex colours) and Quaternius's four-material
+    Clownfish, read and written back with a rig: the same looks per primitive, the same triangles under each, UVs
+    only where a texture samples them, and a clean validator report."""
+    from trimesh.visual.material import MultiMaterial as Multi
+
+    from services.assets.gltf_reader import read_mesh
+    from services.assets.mesh_io import count_elements
+    from tests.helpers_gltf import load_gltf, multi_material_glb, primitive_looks
+
+    source = multi_material_glb()
+    mesh = read_mesh(source)
+    rig = star_rig(mesh, 3)
+    data, info = encode_glb(mesh, rig)
+    assert (info["materials"], info["primitives"], info["textures"]) == (4, 4, 1)
+    out = load_gltf(data)
+    assert primitive_looks(out) == primitive_looks(load_gltf(source))
+    positions = accessor_data(out, out.meshes[0].primitives[0].attributes.POSITION)
+    for prim, look in zip(out.meshes[0].primitives, primitive_looks(out, sort=False)):
+        faces = accessor_data(out, prim.indices).reshape(-1, 3)
+        quad = int(round((positions[faces][..., 0].mean() - 0.5) / 1.5))
+        assert look == primitive_looks(load_gltf(source), sort=False)[quad]
+        assert (prim.attributes.TEXCOORD_0 is not None) == (look[1] is not None)
+    assert count_elements(data, "glb") == (16, 8)  # the primitives share their vertices
+    back = read_skinned(data, load_clips=False)  # and read back once, with their materials
+    assert isinstance(back.mesh.visual.material, Multi) and len(back.mesh.visual.material.materials) == 4
+    np.testing.assert_allclose(back.mesh.vertices, mesh.vertices, atol=1e-6)
+
+    fish_src = read_skinned(CLOWNFISH, load_clips=False)
+    fish_data, fish_info = encode_glb(fish_src.mesh, fish_src.rig)
+    assert fish_info["materials"] == fish_info["primitives"] == 4
+    want, got = primitive_looks(load_gltf(CLOWNFISH), 4), primitive_looks(load_gltf(fish_data), 4)
+    assert [(t, n) for _, t, n in got] == [(t, n) for _, t, n in want]  # no texture, same triangle counts
+    np.testing.assert_allclose([c for c, _, _ in got], [c for c, _, _ in want], atol=0.5 / 255 + 1e-6)  # uint8
+
+    for report in validate_many([data, fish_data]):
+        assert_valid(report, max_warnings=0)
+        assert summary(report)["infos"] == 0

@@ -428,3 +428,46 @@ def test_all_quaternius_models(shared_dir):
             if drift < 1e-6:
                 assert worst < 1e-4, path
     assert len(exact) >= 30 and len(exact) + len(lossy) == 80
+
+
+def test_each_primitive_keeps_its_material():
+    """Four primitives (two base colours, a texture, vertex colours without a material) stay four materials in
+    part order, with the vertices of the parts stacked unchanged and UVs zero-filled where a part has none."""
+    from trimesh.visual.material import MultiMaterial
+
+    from services.assets.gltf_reader import read_mesh
+    from tests.helpers_gltf import MULTI_MATERIAL_COLOUR, MULTI_MATERIAL_TEXEL, multi_material_glb
+
+    mesh = read_mesh(multi_material_glb())
+    assert len(mesh.vertices) == 16 and len(mesh.faces) == 8
+    np.testing.assert_allclose(mesh.vertices[4:8, 0], [1.5, 2.5, 2.5, 1.5])
+    material = mesh.visual.material
+    assert isinstance(material, MultiMaterial) and len(material.materials) == 4
+    assert mesh.visual.face_materials.tolist() == [0, 0, 1, 1, 2, 2, 3, 3]
+    red, blue, textured, coloured = material.materials
+    assert [red.name, blue.name, textured.name] == ["red", "blue", "textured"]
+    assert red.baseColorFactor.tolist() == [204, 13, 13, 255] and blue.baseColorFactor.tolist() == [13, 13, 204, 255]
+    assert textured.baseColorTexture.convert("RGBA").getpixel((0, 0)) == MULTI_MATERIAL_TEXEL
+    assert coloured.baseColorFactor.tolist() == list(MULTI_MATERIAL_COLOUR) and coloured.baseColorTexture is None
+    uv = mesh.visual.uv
+    assert uv.shape == (16, 2) and not uv[:8].any() and not uv[12:].any()
+    np.testing.assert_allclose(uv[8:12], [[0, 0], [1, 0], [1, 1], [0, 1]])  # glTF v flipped to trimesh's
+
+
+def test_clownfish_materials_and_single_material_file(fixtures_dir):
+    from trimesh.visual.material import MultiMaterial
+
+    from services.assets.gltf_reader import read_mesh
+
+    header = json.loads(pygltflib.GLTF2().load_binary(str(fixtures_dir / "quaternius" / "Clownfish.glb"))
+                        .to_json())
+    asset = read_skinned(fixtures_dir / "quaternius" / "Clownfish.glb", load_clips=False)
+    material = asset.mesh.visual.material
+    assert isinstance(material, MultiMaterial) and len(material.materials) == len(header["materials"]) == 4
+    got = sorted(m.baseColorFactor.tolist() for m in material.materials)
+    want = sorted(np.round(np.array(m["pbrMetallicRoughness"]["baseColorFactor"]) * 255).tolist()
+                  for m in header["materials"])
+    assert got == want
+    assert len(asset.mesh.vertices) == len(asset.rig.weights)
+    frog = read_mesh(fixtures_dir / "quaternius" / "Mech_FinnTheFrog-transformed.glb")
+    assert not isinstance(frog.visual.material, MultiMaterial) and frog.visual.material.baseColorTexture is not None

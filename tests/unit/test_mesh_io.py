@@ -196,3 +196,62 @@ def test_inspect_reports_contents_and_problems(fixtures_dir, tmp_path):
     info = inspect_file(tmp_path / "junk.glb")
     assert info["format"] == "glb" and info["problems"][0].startswith("glb_corrupt:")
     assert inspect_file(tmp_path / "missing.obj")["problems"][0].startswith("mesh_unreadable:")
+
+
+def test_obj_and_glb_with_several_materials_keep_each(tmp_path):
+    """An OBJ whose faces use two MTL materials, and a GLB of four primitives, load as one mesh with one material
+    per part (a MultiMaterial), not trimesh's packed single material."""
+    from trimesh.visual.material import MultiMaterial
+
+    from tests.helpers_gltf import multi_material_glb
+
+    (tmp_path / "two.mtl").write_text("newmtl red\nKd 0.9 0.1 0.1\nnewmtl blue\nKd 0.1 0.1 0.9\n")
+    (tmp_path / "two.obj").write_text("mtllib two.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nv 2 0 0\nv 2 1 0\n"
+                                      "usemtl red\nf 1 2 3\nf 2 4 3\nusemtl blue\nf 2 5 4\nf 5 6 4\n")
+    mesh = load_mesh(tmp_path / "two.obj")
+    material = mesh.visual.material
+    assert isinstance(material, MultiMaterial) and len(mesh.faces) == 4
+    colour = {m.name: m.diffuse[:3].tolist() for m in material.materials}
+    assert colour == {"red": [230, 26, 26], "blue": [26, 26, 230]}
+    fm = np.asarray(mesh.visual.face_materials)
+    centres = mesh.triangles_center[:, 0]
+    assert all(material.materials[i].name == ("blue" if x > 1 else "red") for i, x in zip(fm, centres))
+    kept = load_mesh(tmp_path / "two.obj", keep_vertex_order=True)  # the OBJ's v list once, as RigNet indexes it
+    np.testing.assert_array_equal(kept.vertices, [[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0], [2, 0, 0], [2, 1, 0]])
+    assert sorted(map(sorted, kept.faces.tolist())) == [[0, 1, 2], [1, 2, 3], [1, 3, 4], [3, 4, 5]]
+    assert isinstance(kept.visual.material, MultiMaterial) and len(kept.visual.material.materials) == 2
+    info = inspect_file(tmp_path / "two.obj")
+    assert (info["materials"], info["textures"]) == (2, 0)
+
+    glb = tmp_path / "quads.glb"
+    glb.write_bytes(multi_material_glb())
+    mesh = load_mesh(glb)
+    assert isinstance(mesh.visual.material, MultiMaterial) and len(mesh.visual.material.materials) == 4
+    assert count_elements(glb.read_bytes(), "glb") == (16, 8)
+    assert (inspect_file(glb)["materials"], inspect_file(glb)["textures"]) == (3, 1)
+
+
+def test_merge_meshes_visual_policies():
+    """Colour-only parts stay ColorVisuals, one shared material stays a plain TextureVisuals, vertices keep order."""
+    from trimesh.visual.material import MultiMaterial, PBRMaterial
+
+    from services.assets.visuals import merge_meshes
+
+    def box(x: float, visual) -> trimesh.Trimesh:
+        return trimesh.Trimesh(BOX.vertices + [x, 0, 0], BOX.faces, visual=visual, process=False)
+
+    red, blue = np.array([200, 0, 0, 255], np.uint8), np.array([0, 0, 200, 255], np.uint8)
+    coloured = merge_meshes([box(0, trimesh.visual.ColorVisuals(vertex_colors=np.tile(red, (8, 1)))),
+                             box(3, trimesh.visual.ColorVisuals(vertex_colors=np.tile(blue, (8, 1))))])
+    assert coloured.visual.kind == "vertex"
+    np.testing.assert_array_equal(coloured.visual.vertex_colors, np.concatenate([np.tile(red, (8, 1)),
+                                                                                 np.tile(blue, (8, 1))]))
+    np.testing.assert_array_equal(coloured.vertices[8:], BOX.vertices + [3, 0, 0])
+    shared = PBRMaterial(name="one", baseColorFactor=red)
+    single = merge_meshes([box(0, trimesh.visual.TextureVisuals(material=shared)),
+                           box(3, trimesh.visual.TextureVisuals(material=shared))])
+    assert single.visual.material is shared and single.visual.uv is None
+    mixed = merge_meshes([box(0, trimesh.visual.TextureVisuals(material=shared)), box(3, None)])
+    assert isinstance(mixed.visual.material, MultiMaterial)
+    assert mixed.visual.material.materials[1].baseColorFactor.tolist() == [255, 255, 255, 255]
+    assert mixed.visual.face_materials.tolist() == [0] * 12 + [1] * 12

@@ -135,3 +135,27 @@ def test_camera_frame():
     frame = camera_frame(np.array([[0.0, 0.0, 0.0], [2.0, 1.0, 4.0]]))
     np.testing.assert_allclose(frame.center, [1.0, 0.5, 2.0])
     assert frame.scale == 0.25
+
+
+def _colour_counts(image: np.ndarray) -> dict[str, int]:
+    r, g, b = image.reshape(-1, 3).astype(int).T
+    return {"red": int(((r > g + 80) & (r > b + 80)).sum()), "blue": int(((b > r + 80) & (b > g + 80)).sum()),
+            "green": int(((g > r + 80) & (g > b + 80)).sum()), "yellow": int(((r > b + 80) & (g > b + 80)).sum())}
+
+
+def test_every_material_of_a_multi_material_mesh_is_drawn():
+    """The four quads of the multi-material GLB (red and blue factors, a green texture, yellow vertex colours) show
+    all four colours in the first-frame render and in an animation frame (one pyrender primitive per material)."""
+    from services.animation.camera import Camera as ViewCamera
+    from services.animation.render import render_frames
+    from services.assets.gltf_reader import read_mesh
+    from services.assets.preview import pyrender_mesh
+    from tests.helpers_gltf import multi_material_glb
+
+    mesh = read_mesh(multi_material_glb())
+    assert len(pyrender_mesh(mesh).primitives) == 4
+    front = render_first_frames(mesh, size=(256, 128), cameras=["front"])["front"]
+    assert min(_colour_counts(front).values()) > 500
+    camera = ViewCamera(np.diag([1.0, -1.0, -1.0]), np.array([-2.75, 0.5, 8.0]), math.radians(50), 256, 128)
+    frames, silhouettes = render_frames(mesh, mesh.vertices[None], camera)
+    assert min(_colour_counts(frames[0]).values()) > 500 and silhouettes[0].mean() > 0.1
