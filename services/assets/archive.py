@@ -3,6 +3,7 @@ because a single OBJ or glTF upload cannot carry its materials. Unpacked into a 
 checks against zip bombs and path tricks; the model is then read from there like any file next to its resources."""
 from __future__ import annotations
 
+import io
 import shutil
 import stat
 import tempfile
@@ -51,12 +52,12 @@ def _checked(zf: zipfile.ZipFile, max_bytes: int) -> list[zipfile.ZipInfo]:
 
 
 @contextmanager
-def unpacked_model(path: str | Path, max_bytes: int = MAX_UNPACKED_BYTES) -> Iterator[Path]:
-    """The path of the one model file (.glb/.gltf/.obj/.ply/.stl) of the zip at ``path``, unpacked with its
-    siblings into a temporary folder that is removed afterwards. Raises AssetError ``archive_invalid`` for an
-    unsafe or broken archive and for none or several model files."""
+def unpacked_model(source: str | Path | bytes, max_bytes: int = MAX_UNPACKED_BYTES) -> Iterator[Path]:
+    """The path of the one model file (.glb/.gltf/.obj/.ply/.stl) of the zip at ``source`` (a path or the bytes),
+    unpacked with its siblings into a temporary folder that is removed afterwards. Raises AssetError
+    ``archive_invalid`` for an unsafe or broken archive and for none or several model files."""
     try:
-        zf = zipfile.ZipFile(path)
+        zf = zipfile.ZipFile(io.BytesIO(source) if isinstance(source, bytes) else source)
     except (zipfile.BadZipFile, OSError) as exc:
         raise AssetError("archive_invalid", f"not a readable zip archive: {exc}") from None
     with zf, tempfile.TemporaryDirectory(prefix="p3d-archive-") as tmp:

@@ -1,4 +1,5 @@
-"""Load one triangle mesh from OBJ (+MTL/textures), GLB/glTF, PLY or STL, with the format taken from the content.
+"""Load one triangle mesh from OBJ (+MTL/textures), GLB/glTF, PLY or STL, or a zip of one of them with the files it
+refers to (services.assets.archive), with the format taken from the content.
 
 :func:`load_mesh` is also the API's pre-acceptance check, so it rejects bad input early and cheaply: vertex and
 face counts are read from headers / counted in the raw bytes before any parsing, and every failure is an
@@ -15,11 +16,12 @@ import struct
 import numpy as np
 import trimesh
 
+from services.assets.archive import ZIP_MAGIC, unpacked_model
 from services.assets.errors import AssetError
 from services.assets.gltf_reader import read_mesh, split_gltf
 from services.assets.visuals import merge_meshes
 
-FORMATS = ("glb", "gltf", "obj", "ply", "stl")
+FORMATS = ("glb", "gltf", "obj", "ply", "stl", "zip")
 _HEAD = 1 << 20  # bytes looked at when sniffing text formats
 _OBJ_LINE = re.compile(rb"(?m)^[ \t]*v[ \t]+[-+.\dnNiI]")
 
@@ -28,6 +30,8 @@ def sniff_format(data: bytes) -> str | None:
     """The format of ``data`` from its content alone: one of :data:`FORMATS`, or None when unrecognised."""
     if data[:4] == b"glTF":
         return "glb"
+    if data[:4] == ZIP_MAGIC:
+        return "zip"
     if data[:4] in (b"ply\n", b"ply\r"):
         return "ply"
     if len(data) >= 84 and 84 + 50 * struct.unpack_from("<I", data, 80)[0] == len(data):
@@ -132,11 +136,17 @@ def load_mesh(source: str | os.PathLike | bytes, file_type: str | None = None, *
     declared = _normalise_type(file_type) if file_type else None
     if fmt is None:
         if declared is None:
-            raise AssetError("unsupported_format", f"{what} is not a GLB, glTF, OBJ, PLY or STL file")
+            raise AssetError("unsupported_format", f"{what} is not a GLB, glTF, OBJ, PLY, STL or ZIP file")
         fmt = declared
     elif declared is not None and declared != fmt and {declared, fmt} != {"glb", "gltf"}:
         raise AssetError("format_mismatch", f"{what} was declared {declared} but its content is {fmt}")
 
+    if fmt == "zip":
+        with unpacked_model(data) as model:
+            mesh = load_mesh(model, max_vertices=max_vertices, max_faces=max_faces,
+                             keep_vertex_order=keep_vertex_order)
+        mesh.metadata["archive"] = True
+        return mesh
     counts = count_elements(data, fmt)
     if counts is not None:
         _check_limits(*counts, max_vertices, max_faces, what)

@@ -11,7 +11,7 @@ from services.settings import Limits
 
 MEDIA_TYPES = {
     "glb": "model/gltf-binary", "gltf": "model/gltf+json", "obj": "model/obj", "ply": "application/x-ply",
-    "stl": "model/stl", "mp4": "video/mp4", "mov": "video/quicktime", "webm": "video/webm",
+    "stl": "model/stl", "zip": "application/zip", "mp4": "video/mp4", "mov": "video/quicktime", "webm": "video/webm",
 }
 
 
@@ -102,5 +102,7 @@ def probe_upload(path: Path, limits: Limits) -> ProbedInput:
         return probe_video(path, video, limits)
     fmt = sniff_format(head)
     if fmt is None:
-        raise InputRejected("unsupported_media_type", "the file is not a GLB, glTF, OBJ, PLY, STL, MP4, MOV or WebM")
+        raise InputRejected("unsupported_media_type",
+                            "the file is not a GLB, glTF, OBJ, PLY, STL, a ZIP of one of them with its textures, "
+                            "MP4, MOV or WebM")
     return probe_mesh(path, fmt, limits)

@@ -21,6 +21,16 @@ def test_obj_and_video_uploads(harness):
     assert video["kind"] == "video" and video["metadata"]["width"] > 0 and video["metadata"]["seconds"] > 0
 
 
+def test_zip_of_an_obj_with_its_texture(harness, tmp_path):
+    from tests.unit.test_archive import make_zip, textured_cube_zip
+
+    body = harness.upload_ok(textured_cube_zip(tmp_path).read_bytes(), "cube.zip")
+    assert body["kind"] == "mesh" and body["format"] == "zip" and body["media_type"] == "application/zip"
+    assert body["metadata"] == {"vertices": 20, "faces": 12}  # OBJ vertices split where their UVs differ
+    make_zip(tmp_path / "evil.zip", {"../../cube.obj": CUBE_OBJ})
+    assert_problem(harness.upload((tmp_path / "evil.zip").read_bytes(), "evil.zip"), 422, "mesh_invalid")
+
+
 def test_truncated_glb_is_rejected_and_nothing_is_stored(harness):
     r = harness.upload(FISH_GLB.read_bytes()[:5000], "fish.glb")
     body = assert_problem(r, 422, "mesh_invalid")

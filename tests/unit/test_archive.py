@@ -79,3 +79,17 @@ def test_the_unpacked_size_is_bounded(tmp_path):
     with pytest.raises(AssetError, match="unpacks to"):
         with unpacked_model(path, max_bytes=1 << 19):
             pass
+
+
+def test_a_zipped_obj_is_read_with_its_material_and_texture(tmp_path):
+    from services.assets.mesh_io import load_mesh, sniff_format
+
+    data = textured_cube_zip(tmp_path).read_bytes()
+    assert sniff_format(data) == "zip"
+    mesh = load_mesh(data, file_type="zip", max_faces=100)
+    assert len(mesh.faces) == 12 and mesh.metadata["archive"]
+    image = mesh.visual.material.image
+    assert image is not None and image.convert("RGB").getpixel((0, 0)) == (200, 40, 30)
+    with pytest.raises(AssetError) as err:
+        load_mesh(data, max_faces=5)  # the limits apply to the model inside
+    assert err.value.code == "mesh_too_large"
