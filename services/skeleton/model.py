@@ -12,7 +12,12 @@ Blocks use PyTorch SDPA attention and a per-layer KV cache ``[(k, v)] * n_layers
 ``SkeletonModelConfig()`` is the CPU default (4 x 192, 72 joints, a 65-token prefix from a 64-latent encoder);
 ``SkeletonModelConfig.opt350m()`` the official shape
 (24 layers x 1024, 16 heads, FFN 4096, ReLU, post-LN, dropout 0.1, Michelangelo shapevae-256 encoder, 101 joints).
-Official position tables carry OPT's +2 offset; ours start at 0 (drop the first two rows when mapping weights).
+``SkeletonModelConfig.official()`` adds the options under which the *official* checkpoint's math is reproduced
+exactly (weights mapped by ``services.official.skeleton``): ``cond_head_proj`` (shape token 0, the CLS, has its own
+projection ``cond_head_proj``; the latents use ``cond_proj``), ``cond_norm=False``, ``tie_head`` (lm_head = token
+embedding), ``pos_offset=2`` (OPT's +2: the table has max_len + 2 rows and row i + 2 serves position i) and
+``indicator_rows=101`` (official target-aware table: prefix row 0, token t >= 1 row 1 + (t - 1) // 4 while that row
+exists, no indicator for joint 101). The defaults keep our own checkpoints' behaviour (``from_dict``).
 """
 from __future__ import annotations
 
@@ -45,11 +50,30 @@ class SkeletonModelConfig:
     # LayerNorm on the shape tokens before cond_proj (fixes the prefix scale whatever the encoder's output scale);
     # skeleton-v1 was trained without it, and checkpoints without the key load with False
     cond_norm: bool = True
+    # official-checkpoint options (defaults = our models; see the module docstring)
+    cond_head_proj: bool = False   # separate projection for shape token 0 (CLS)
+    tie_head: bool = False         # head.weight is tok_emb.weight
+    pos_offset: int = 0            # OPT's +2: position p uses row p + pos_offset
+    indicator_rows: int = 0        # 0 -> max_joints + 1; indicators >= rows add nothing
 
     @classmethod
     def opt350m(cls) -> "SkeletonModelConfig":
         return cls(encoder=ShapeEncoderConfig.official(), d_model=1024, n_layers=24, n_heads=16, d_ff=4096,
                    max_joints=101, dropout=0.1, post_ln=True, activation="relu")
+
+    @classmethod
+    def official(cls, encoder: ShapeEncoderConfig | None = None, d_model: int = 1024, n_layers: int = 24,
+                 n_heads: int = 16, d_ff: int = 4096, max_joints: int = 101,
+                 indicator_rows: int = 101) -> "SkeletonModelConfig":
+        """The official Puppeteer skeleton model (``puppeteer_skeleton_w_diverse_pose.pth``): OPT-350M shape on the
+        shapevae-256 encoder, with the official embedding / head conventions. Dropout 0 (inference)."""
+        return cls(encoder=encoder or ShapeEncoderConfig.official(), d_model=d_model, n_layers=n_layers,
+                   n_heads=n_heads, d_ff=d_ff, max_joints=max_joints, dropout=0.0, post_ln=True, activation="relu",
+                   cond_norm=False, cond_head_proj=True, tie_head=True, pos_offset=2, indicator_rows=indicator_rows)
+
+    @property
+    def n_indicator_rows(self) -> int:
+        return self.indicator_rows or self.max_joints + 1
 
     @property
     def n_prefix(self) -> int:
@@ -126,12 +150,13 @@ class SkeletonModel(nn.Module):
         D = cfg.d_model
         self.encoder = ShapeEncoder(cfg.encoder)
         self.cond_ln = nn.LayerNorm(cfg.encoder.width) if cfg.cond_norm else nn.Identity()
+        self.cond_head_proj = nn.Linear(cfg.encoder.width, D) if cfg.cond_head_proj else None
         self.cond_proj = nn.Linear(cfg.encoder.width, D)
         self.tok_emb = nn.Embedding(cfg.vocab_size, D)
-        self.pos_emb = nn.Embedding(cfg.max_len, D)
+        self.pos_emb = nn.Embedding(cfg.max_len + cfg.pos_offset, D)
         self.seg_emb = nn.Embedding(2, D)
         self.slot_emb = nn.Embedding(OFFSET + cfg.tokens_per_group, D)
-        self.indicator = nn.Parameter(torch.zeros(cfg.max_joints + 1, D))
+        self.indicator = nn.Parameter(torch.zeros(cfg.n_indicator_rows, D))
         self.drop = nn.Dropout(cfg.dropout)
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layers))
         self.ln_f = nn.Identity() if cfg.post_ln else nn.LayerNorm(D)
@@ -146,17 +171,26 @@ class SkeletonModel(nn.Module):
             elif isinstance(m, nn.Embedding):
                 nn.init.normal_(m.weight, std=0.02)
         nn.init.trunc_normal_(self.indicator, std=0.02)
+        if cfg.tie_head:
+            self.head.weight = self.tok_emb.weight
 
     # -- embeddings -------------------------------------------------------------------------------------------
     def encode(self, points: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
         """(B, N, 3) encoder-frame points, (B, N, 3) normals -> (B, P, encoder width) shape tokens."""
         return self.encoder(points, normals)
 
+    def cond_tokens(self, shape: torch.Tensor) -> torch.Tensor:
+        """shape (B, P, De) -> (B, P, D) projected condition tokens (CLS through ``cond_head_proj`` when set)."""
+        x = self.cond_ln(shape)
+        if self.cond_head_proj is None:
+            return self.cond_proj(x)
+        return torch.cat([self.cond_head_proj(x[:, :1]), self.cond_proj(x[:, 1:])], dim=1)
+
     def embed_prefix(self, shape: torch.Tensor, prefix_indicator: torch.Tensor) -> torch.Tensor:
         """shape (B, P, De), prefix_indicator (B,) int -> (B, P, D)."""
         P = shape.shape[1]
-        pos = torch.arange(P, device=shape.device)
-        return (self.cond_proj(self.cond_ln(shape)) + self.seg_emb.weight[0] + self.pos_emb(pos)
+        pos = torch.arange(P, device=shape.device) + self.cfg.pos_offset
+        return (self.cond_tokens(shape) + self.seg_emb.weight[0] + self.pos_emb(pos)
                 + self.indicator[prefix_indicator][:, None])
 
     def embed_tokens(self, tokens: torch.Tensor, indicators: torch.Tensor, start: int = 0) -> torch.Tensor:
@@ -164,10 +198,12 @@ class SkeletonModel(nn.Module):
         -> (B, T, D)."""
         T = tokens.shape[1]
         t = torch.arange(start, start + T, device=tokens.device)
-        pos = self.pos_emb(self.cfg.n_prefix + t)
+        pos = self.pos_emb(self.cfg.n_prefix + t + self.cfg.pos_offset)
         cyc = OFFSET + (t - 1).remainder(self.cfg.tokens_per_group)
         slot = torch.where(tokens < OFFSET, tokens, cyc[None].expand_as(tokens))
-        ind = self.indicator[indicators.clamp_min(0)] * (indicators >= 0)[..., None]
+        rows = self.indicator.shape[0]
+        has = (indicators >= 0) & (indicators < rows)
+        ind = self.indicator[indicators.clamp(0, rows - 1)] * has[..., None]
         return self.tok_emb(tokens) + self.seg_emb.weight[1] + pos + self.slot_emb(slot) + ind
 
     # -- transformer ------------------------------------------------------------------------------------------

@@ -23,7 +23,10 @@ No pretrained weights exist here; the encoder is trained with its consumer.
 
 Stable interface (the skinning network imports it): ``ShapeEncoderConfig``, ``ShapeEncoder(cfg)``,
 ``ShapeEncoder.forward(points, normals) -> (B, 1 + num_latents, width)``, ``ShapeEncoder.num_tokens``,
-``ShapeEncoder.width``, ``FourierEmbedder``, ``to_encoder_frame``.
+``ShapeEncoder.width``, ``FourierEmbedder``, ``to_encoder_frame``; the stages of ``forward`` are public too
+(``encode_latents``, ``kl_mode``, ``decode_latents``), so tests can compare intermediates with Michelangelo's.
+Official Michelangelo weights map onto this module with ``services.official.michelangelo.map_michelangelo`` (its
+per-head [q|k|v] packing is undone there; q.k scaled by d^-1/2 overall, as SDPA does; exact GELU; pre-LN).
 """
 from __future__ import annotations
 
@@ -189,8 +192,9 @@ class ShapeEncoder(nn.Module):
             feats = torch.cat([feats, normals], dim=-1)
         return self.input_proj(feats)
 
-    def forward(self, points: torch.Tensor, normals: torch.Tensor | None = None) -> torch.Tensor:
-        """points (B, N, 3) (max |coord| ~ 1), normals (B, N, 3) -> (B, 1 + num_latents, width) float tokens."""
+    def encode_latents(self, points: torch.Tensor, normals: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, N, 3), (B, N, 3) -> (B, 1 + num_latents, width): cross block, self blocks, ``ln_post`` (Michelangelo's
+        ``encode_latents``: row 0 = CLS, rows 1.. = latents before the KL bottleneck)."""
         if points.dim() == 2:
             points = points[None]
             normals = None if normals is None else normals[None]
@@ -199,11 +203,23 @@ class ShapeEncoder(nn.Module):
         x = self.cross(x, data)
         for blk in self.self_blocks:
             x = blk(x)
-        x = self.ln_post(x)
-        cls, lat = x[:, :1], x[:, 1:]
+        return self.ln_post(x)
+
+    def kl_mode(self, latents: torch.Tensor) -> torch.Tensor:
+        """(B, L, width) latents -> (B, L, embed_dim) posterior mean (= mode) of ``pre_kl``; identity without one."""
         if self.cfg.embed_dim > 0:
-            mean = self.pre_kl(lat)[..., : self.cfg.embed_dim]  # posterior mode: deterministic
-            lat = self.post_kl(mean)
+            return self.pre_kl(latents)[..., : self.cfg.embed_dim]
+        return latents
+
+    def decode_latents(self, mode: torch.Tensor) -> torch.Tensor:
+        """(B, L, embed_dim) -> (B, L, width): ``post_kl`` then the ``decoder_layers`` self blocks."""
+        lat = self.post_kl(mode) if self.cfg.embed_dim > 0 else mode
         for blk in self.decoder_blocks:
             lat = blk(lat)
-        return torch.cat([cls, lat], dim=1)
+        return lat
+
+    def forward(self, points: torch.Tensor, normals: torch.Tensor | None = None) -> torch.Tensor:
+        """points (B, N, 3) (max |coord| ~ 1), normals (B, N, 3) -> (B, 1 + num_latents, width) float tokens:
+        CLS from :meth:`encode_latents`, then ``decode_latents(kl_mode(latents))``."""
+        x = self.encode_latents(points, normals)
+        return torch.cat([x[:, :1], self.decode_latents(self.kl_mode(x[:, 1:]))], dim=1)
