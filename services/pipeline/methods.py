@@ -25,6 +25,10 @@ class MethodUnavailable(ValueError):
     pass
 
 
+class GenerationFailed(ValueError):
+    """A model produced no usable result for this input (only possible with unconstrained official decoding)."""
+
+
 def installed_checkpoint(kind: str, settings: Settings) -> Path | None:
     """The newest ``models/{kind}-*/model.pt``, or None."""
     return _listing(kind, settings)[0]

@@ -38,7 +38,10 @@ def make_skeleton(mesh, requested: str = "auto", *, max_joints: int = 64, decodi
         from services.official.skeleton import official_skeleton
 
         model = official_model("skeleton", settings or Settings())
-        return official_skeleton(mesh, model, grammar=decoding == "constrained").validate()
+        try:
+            return official_skeleton(mesh, model, grammar=decoding == "constrained").validate()
+        except ValueError as exc:  # exact official decoding can end without a usable skeleton
+            raise methods.GenerationFailed(f"{exc}; skeleton_decoding 'constrained' cannot fail this way") from None
     if method == "model":
         from services.skeleton.predict import predict_skeleton
 

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import json
 
-from services.pipeline.methods import MethodUnavailable
+from services.pipeline.methods import GenerationFailed, MethodUnavailable
 from services.pipeline.rigging import make_skeleton, make_weights
 from services.pipeline.runner import Cancelled, StageContext, StageFailed
 
@@ -15,6 +15,8 @@ def _method(fn, *args, **kwargs):
         return fn(*args, **kwargs)
     except MethodUnavailable as exc:
         raise StageFailed("model_unavailable", str(exc)) from None
+    except GenerationFailed as exc:
+        raise StageFailed("generation_failed", str(exc)) from None
 
 
 def _encode(encode_glb, *args, **kwargs) -> bytes:
