@@ -4,7 +4,10 @@ The official pipeline (method notes §3.3, §6.2) takes the weights of the neare
 each vertex over its 1-ring, zeroes weights below 0.35 x the row max (0.15 in most evaluations, after zeroing
 < 1e-3) and renormalises. Here the transfer may blend the k nearest points by inverse distance (k=1 is the official
 rule), the 1-ring is symmetric (RigNet's filter; the official code only looks at higher-index neighbours), and a
-top-k limit (GLB: 4 influences) can follow. Every function returns rows summing to 1.
+top-k limit (GLB: 4 influences) can follow. Every function returns rows summing to 1, except where
+``normalise=False`` asks for the official intermediate (services.official.skinning reproduces main.py with
+``points_to_vertices(k=1, normalise=False)``, ``smooth_one_ring(directed=True, normalise=False)`` and
+``threshold_weights(relative=0.35)``).
 """
 from __future__ import annotations
 
@@ -22,12 +25,14 @@ def _normalise(W: np.ndarray) -> np.ndarray:
 
 
 def points_to_vertices(
-    points: np.ndarray, point_weights: np.ndarray, vertices: np.ndarray, k: int = 1, power: float = 2.0
+    points: np.ndarray, point_weights: np.ndarray, vertices: np.ndarray, k: int = 1, power: float = 2.0,
+    normalise: bool = True,
 ) -> np.ndarray:
     """Transfer (N, J) weights at (N, 3) points to (V, 3) vertices: (V, J) float64, rows summing to 1.
 
     Each vertex blends its ``k`` nearest points with weights 1 / d**power (Shepard); a vertex on a point takes that
-    point's weights. ``k=1`` copies the nearest point's row (the official rule).
+    point's weights. ``k=1`` copies the nearest point's row (the official rule). ``normalise=False``: the blended
+    rows as they are (the official code copies the row of a softmax over all slots, then keeps the valid columns).
     """
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     point_weights = np.clip(np.asarray(point_weights, dtype=np.float64), 0.0, None)
@@ -38,7 +43,8 @@ def points_to_vertices(
     scale = max(float(np.ptp(points, axis=0).max()), 1e-30)
     inv = 1.0 / np.maximum(dist, 1e-12 * scale) ** power
     blend = inv / inv.sum(axis=1, keepdims=True)
-    return _normalise(np.einsum("vk,vkj->vj", blend, point_weights[idx]))
+    W = point_weights[idx[:, 0]] if k == 1 else np.einsum("vk,vkj->vj", blend, point_weights[idx])
+    return _normalise(W) if normalise else W
 
 
 def mesh_edges(faces: np.ndarray) -> np.ndarray:
@@ -49,20 +55,29 @@ def mesh_edges(faces: np.ndarray) -> np.ndarray:
     return np.unique(e, axis=0)
 
 
-def smooth_one_ring(weights: np.ndarray, edges: np.ndarray, iterations: int = 1) -> np.ndarray:
+def smooth_one_ring(weights: np.ndarray, edges: np.ndarray, iterations: int = 1, *, directed: bool = False,
+                    normalise: bool = True) -> np.ndarray:
     """Replace each vertex's (V, J) weights by the mean over its 1-ring neighbours (itself excluded), symmetric over
-    the (E, 2) edges, ``iterations`` times; a vertex without neighbours keeps its weights. Rows sum to 1."""
+    the (E, 2) edges, ``iterations`` times; a vertex without neighbours keeps its weights. Rows sum to 1.
+
+    ``directed=True`` is the official ``post_filter``: the adjacency has only edge[0] -> edge[1], so with the
+    (min, max) edges each vertex averages over its higher-index neighbours. ``normalise=False`` skips the final
+    renormalisation."""
     W = np.asarray(weights, dtype=np.float64)
     V = len(W)
     e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
-    A = coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(V, V)).tocsr()
+    if directed:
+        A = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(V, V)).tocsr()
+    else:
+        A = coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
+                       shape=(V, V)).tocsr()
     A.data[:] = 1.0  # repeated edges count once
     degree = np.asarray(A.sum(axis=1)).ravel()
     lonely = degree == 0
     for _ in range(iterations):
         mean = (A @ W) / np.maximum(degree, 1)[:, None]
         W = np.where(lonely[:, None], W, mean)
-    return _normalise(W)
+    return _normalise(W) if normalise else W
 
 
 def threshold_weights(weights: np.ndarray, relative: float = 0.35, absolute: float = 0.0) -> np.ndarray:
