@@ -46,3 +46,15 @@ def test_a_dropped_in_skeleton_checkpoint_rigs_a_mesh(settings):
     # back in the mesh frame: inside the cube the official frame maps to (centre +- half the longest side)
     centre, half = mesh.bounds.mean(axis=0), (mesh.bounds[1] - mesh.bounds[0]).max() / 2
     assert np.all(np.abs(rig.joints - centre) <= half * 1.01)
+
+
+def test_a_dropped_in_skin_checkpoint_weights_a_rig(settings):
+    from services.pipeline.rigging import make_weights
+    from services.skeleton.geometric import geometric_skeleton
+
+    install(settings, "tiny_skin_depth1.pth", "puppeteer_skin_w_diverse_pose_depth1.pth")
+    mesh = load_mesh(FISH)
+    rig = geometric_skeleton(mesh, max_joints=12)
+    weights = make_weights(mesh, rig, "official", settings=settings)
+    assert weights.shape == (len(mesh.vertices), rig.num_joints) and np.all(weights >= 0)
+    np.testing.assert_allclose(weights.sum(axis=1), 1.0, atol=1e-5)
