@@ -3,22 +3,26 @@
 SQLite: WAL mode, foreign keys on, a 30 s busy timeout, and SQLAlchemy (not the sqlite3 module) emitting BEGIN
 so that reads are transactional too; the engine from ``writer()`` begins with BEGIN IMMEDIATE, taking the write
 lock up front so that read-then-write transactions serialise instead of failing with SQLITE_BUSY mid-way.
-PostgreSQL: the psycopg 3 driver, pre-ping on checkout, a 5 s connect timeout.
+PostgreSQL: the psycopg 3 driver, a ping on checkout after PING_IDLE_S idle, a 5 s connect timeout, single-statement
+reads in autocommit (``reader()``). Both pools hold as many connections as the API's threadpool has threads.
 """
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.engine import URL, make_url
-from sqlalchemy.exc import InterfaceError, OperationalError
+from sqlalchemy.exc import DisconnectionError, InterfaceError, OperationalError
 from sqlalchemy.exc import TimeoutError as PoolTimeout
 
 from services.storage.errors import StorageUnavailable
 
 _SQLITE_BEGIN = "p3d_sqlite_begin"
+_CHECKIN = "p3d_checkin"
+PING_IDLE_S = 10.0
 
 
 def normalize_url(database_url: str) -> URL:
@@ -40,13 +44,45 @@ def make_engine(database_url: str) -> Engine:
         event.listen(engine, "begin", _sqlite_begin)
         return engine
     if url.get_backend_name() == "postgresql":
-        return create_engine(url, pool_pre_ping=True, connect_args={"connect_timeout": 5})
+        engine = create_engine(url, pool_size=10, max_overflow=10, connect_args={"connect_timeout": 5})
+        event.listen(engine, "checkout", _ping_if_idle(engine))
+        event.listen(engine, "checkin", _mark_checkin)
+        return engine
     raise ValueError(f"unsupported database {url.get_backend_name()!r}: use sqlite or postgresql")
+
+
+def reader(engine: Engine) -> Engine:
+    """The same pool for single-statement reads: on PostgreSQL in autocommit (no BEGIN / COMMIT round trips per
+    status poll); SQLite reads stay in a deferred transaction, which costs no round trip."""
+    if engine.dialect.name == "postgresql":
+        return engine.execution_options(isolation_level="AUTOCOMMIT")
+    return engine
 
 
 def writer(engine: Engine) -> Engine:
     """The same pool, beginning write transactions with BEGIN IMMEDIATE on SQLite (no effect elsewhere)."""
     return engine.execution_options(**{_SQLITE_BEGIN: "IMMEDIATE"})
+
+
+def _ping_if_idle(engine: Engine):
+    """A checkout hook: ping a pooled connection that sat idle for PING_IDLE_S or more, and have the pool replace it
+    if the ping fails (a restarted or failed-over server). SQLAlchemy's pool_pre_ping would ping on every checkout:
+    one more round trip for each status poll. A connection that broke while busy fails its statement instead; the
+    error becomes StorageUnavailable (503, a retried task) and SQLAlchemy drops the pool's older connections."""
+
+    def hook(dbapi_connection: Any, record: Any, _proxy: Any) -> None:
+        if time.monotonic() - record.info.get(_CHECKIN, float("-inf")) < PING_IDLE_S:
+            return
+        try:
+            engine.dialect.do_ping(dbapi_connection)
+        except Exception as exc:  # any driver error: the connection is unusable
+            raise DisconnectionError(f"pooled connection failed its ping: {exc}") from exc
+
+    return hook
+
+
+def _mark_checkin(_dbapi_connection: Any, record: Any) -> None:
+    record.info[_CHECKIN] = time.monotonic()
 
 
 def _sqlite_connect(dbapi_connection: Any, _record: Any) -> None:

@@ -14,6 +14,7 @@ import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
 from sqlalchemy import inspect, text
+from sqlalchemy.engine import make_url
 
 from services.storage.db import make_engine
 from services.storage.errors import ActiveJobLimit, InvalidPageToken, StorageUnavailable, VersionMismatch
@@ -23,6 +24,7 @@ from services.storage.migrate import upgrade
 from services.storage.models import Base
 from services.storage.records import IdempotencyState, Job, JobOutput, JobStatus, StoredResponse, UploadKind
 from tests.storage_servers import (  # noqa: F401
+    POSTGRES_ADMIN_URL,
     TABLES,
     database_url,
     fresh_postgres_database,
@@ -595,4 +597,33 @@ def test_unreachable_database_is_storage_unavailable(tmp_path: Path) -> None:
             store.create_tenant("x")
         with pytest.raises(StorageUnavailable):
             upgrade(url)
+        store.close()
+
+
+def test_a_pooled_connection_killed_while_idle_is_replaced(postgres_url: str, monkeypatch) -> None:
+    """PostgreSQL restarted (or its backends terminated) while the API's pool sat idle: after PING_IDLE_S the
+    checkout ping notices and the pool reconnects, so no request fails; a connection checked out again sooner
+    fails once with StorageUnavailable (503) and the pool then reconnects."""
+    import psycopg
+
+    from services.storage import db
+
+    store = JobStore(postgres_url)
+    try:
+        def kill_backends() -> None:
+            name = make_url(postgres_url).database
+            with psycopg.connect(POSTGRES_ADMIN_URL, autocommit=True) as admin:
+                admin.execute("SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
+                              "WHERE datname = %s AND pid <> pg_backend_pid()", (name,))
+
+        assert store.get_job_by_id("nope") is None  # a pooled connection now exists
+        kill_backends()
+        monkeypatch.setattr(db, "PING_IDLE_S", 0.0)  # as if it had been idle long enough
+        assert store.get_job_by_id("nope") is None
+        monkeypatch.setattr(db, "PING_IDLE_S", 3600.0)
+        kill_backends()
+        with pytest.raises(StorageUnavailable):
+            store.get_job_by_id("nope")
+        assert store.get_job_by_id("nope") is None
+    finally:
         store.close()

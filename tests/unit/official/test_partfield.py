@@ -1,5 +1,6 @@
-"""PartField (services.skinning.partfield): key layout of the tiny official PartField, the scatter / sample helpers,
-and the tiny reference pair (``B_partfield_feats``), which our implementation does not reproduce yet (xfail)."""
+"""PartField (services.skinning.partfield): key layout of the tiny official PartField, the voxel / scatter / sample
+helpers, and the tiny reference pair (``B_partfield_feats``), reproduced in float32 within 1e-5 (max abs diff
+9.5e-6 on features of magnitude ~20: float32 rounding; a float64 run of ours is 5.9e-6 from the reference)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -10,7 +11,7 @@ import torch
 import torch.nn.functional as F
 
 from services.official.skinning import PARTFIELD_PREFIX, partfield_config_from_state_dict
-from services.skinning.partfield import (PartField, PartFieldConfig, avg_voxelize, sample_triplane,
+from services.skinning.partfield import (PartField, PartFieldConfig, avg_voxelize, plane_texels, sample_triplane,
                                          scatter_planes, trilinear_devoxelize, voxel_coords)
 
 FIX = Path(__file__).resolve().parents[2] / "fixtures" / "puppeteer_compat"
@@ -41,14 +42,21 @@ def test_tiny_partfield_loads_strictly_and_gives_448_features(tiny_sd):
     assert f.shape == (1, 300, 448) and torch.isfinite(f).all()
 
 
+def test_plane_texels_floor_the_centred_coordinates():
+    R = 8
+    c = torch.tensor([[[-0.5, 0.0, 0.5], [-0.7, 0.49, 0.123], [0.125, 0.1251, 0.75]]])
+    want = torch.tensor([[[0, 4, 7], [0, 7, 4], [4, 5, 7]]])  # u = c / (1 + 1e-5) + 0.5, floored
+    torch.testing.assert_close(plane_texels(c, R), want)
+
+
 def test_scatter_planes_is_a_per_texel_mean():
     g = torch.Generator().manual_seed(0)
-    xyz = torch.rand(1, 200, 3, generator=g) * 2 - 1
+    c = torch.rand(1, 200, 3, generator=g) - 0.5
     feats = torch.randn(1, 5, 200, generator=g)
     R = 8
-    tp = scatter_planes(feats, xyz, R)
+    tp = scatter_planes(feats, c, R)
     assert tp.shape == (1, 3, 5, R, R)
-    pix = ((xyz[0] + 1) * 0.5 * (R - 1)).round().long()
+    pix = ((c[0] + 0.5) * R).floor().long()
     for p, (a, b) in enumerate(((0, 1), (1, 2), (0, 2))):
         for h in range(R):
             for w in range(R):
@@ -72,18 +80,25 @@ def test_sampling_reads_the_scattered_texel_back():
                                tp[0, 0, :, 0, R - 1] + tp[0, 1, :, R // 2, 0] + tp[0, 2, :, R // 2, R - 1])
 
 
-def test_voxelize_devoxelize_round_trip_on_voxel_centres():
+def test_voxel_coords_scale_by_the_resolution_and_clamp():
     R = 6
+    vc = voxel_coords(torch.tensor([[[-1.0, 0.0, 1.0], [-3.0, 0.5, 0.9]]]), R)
+    torch.testing.assert_close(vc, torch.tensor([[[0.0, 3.0, 5.0], [0.0, 4.5, 5.0]]]))
+
+
+def test_devoxelize_reads_the_grid_with_x_and_z_swapped():
+    """Voxelised at (x, y, z), read back at voxel (z, y, x) (the official sampler's axis order); trilinear between."""
+    R = 5
     idx = torch.stack(torch.meshgrid(*[torch.arange(R)] * 3, indexing="ij"), -1).reshape(1, -1, 3)
-    xyz = idx.float() / (R - 1) * 2 - 1
     feats = torch.randn(1, 3, idx.shape[1])
-    vc = voxel_coords(xyz, R)
-    grid = avg_voxelize(feats, vc, R)
-    torch.testing.assert_close(trilinear_devoxelize(grid, vc), feats)
+    grid = avg_voxelize(feats, idx.float(), R)
+    torch.testing.assert_close(grid.view(1, 3, -1), feats)  # one point per voxel, flat index x R^2 + y R + z
+    got = trilinear_devoxelize(grid, idx.float())
+    torch.testing.assert_close(got, grid[0][:, idx[0, :, 2], idx[0, :, 1], idx[0, :, 0]][None])
+    mid = trilinear_devoxelize(grid, torch.tensor([[[1.25, 2.0, 3.0]]]))[0, :, 0]
+    torch.testing.assert_close(mid, 0.75 * grid[0, :, 3, 2, 1] + 0.25 * grid[0, :, 3, 2, 2])
 
 
-@pytest.mark.xfail(strict=True, reason="PartField details the compat notes leave open (PVCNN input width 8, norms, "
-                                       "activations, pooling) are guesses: B_partfield_feats not reproduced yet")
 def test_tiny_partfield_reproduces_the_reference_features(tiny_sd):
     z = np.load(FIX / "skinning_vectors.npz")
     m = PartField(PartFieldConfig.tiny())

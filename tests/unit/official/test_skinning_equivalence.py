@@ -5,8 +5,8 @@ shared/reference/puppeteer_compat) goes through ``load_official_skin``, the load
 ``puppeteer_skin_w_diverse_pose_depth1.pth`` goes through. Case A (fixed random PartField features, cast to f32)
 reproduces every recorded intermediate and the post-processed vertex weights in float32 within 1e-5; the shape
 tokens come out of our ShapeEncoder through the Michelangelo mapping. Case B (the tiny PartField inside): the head
-reproduces ``B_weights`` from the reference PartField features; our PartField itself does not yet reproduce
-``B_partfield_feats`` (see tests/unit/official/test_partfield.py)."""
+reproduces ``B_weights`` from the reference PartField features, and with our PartField computing them (max abs diff
+3.8e-6; the features themselves: tests/unit/official/test_partfield.py)."""
 from __future__ import annotations
 
 import hashlib
@@ -130,7 +130,6 @@ def test_case_b_weights_from_the_reference_partfield_features(model, z):
     close(w[0], z["B_weights"])
 
 
-@pytest.mark.xfail(strict=True, reason="our PartField does not yet reproduce the official one (see partfield.py)")
 def test_case_b_weights_with_partfield_inside(model, z):
     inputs = {k: z[k] for k in ("sample_points", "bone_coor", "graph_dist", "valid_mask", "pc_w_norm")}
     close(official_point_weights(model, inputs), z["B_weights"])
