@@ -35,7 +35,7 @@ from sqlalchemy.orm import Session
 from services.storage import page_tokens
 from services.storage.api_keys import display_prefix, generate_key, hash_key
 from services.storage.clock import Clock, utc_now
-from services.storage.db import db_errors, make_engine, writer
+from services.storage.db import db_errors, make_engine, reader, writer
 from services.storage.errors import ActiveJobLimit, VersionMismatch
 from services.storage.filenames import sanitize_filename
 from services.storage.ids import new_id
@@ -74,6 +74,7 @@ class JobStore:
         """``database_url``: ``sqlite:///path/to/file.db`` or ``postgresql://user@host/db``. The schema must
         exist: run ``services.storage.migrate.upgrade(database_url)`` at start-up first."""
         self._engine = make_engine(database_url)
+        self._reader = reader(self._engine)  # every read below is one statement: autocommit is safe
         self._writer = writer(self._engine)
         self._clock = clock
         # (job type, history) -> (monotonic time, mean run seconds or None): ETAs are estimates, and every status read of a
@@ -90,7 +91,7 @@ class JobStore:
 
     @contextmanager
     def _tx(self, write: bool = False) -> Iterator[Session]:
-        with db_errors(), Session(self._writer if write else self._engine, expire_on_commit=False) as session:
+        with db_errors(), Session(self._writer if write else self._reader, expire_on_commit=False) as session:
             with session.begin():
                 yield session
 
@@ -277,7 +278,7 @@ class JobStore:
         """Any tenant's job: for workers and sweepers, which act on job ids alone. The API uses get_job."""
         # a Core read: every status poll lands here, and the ORM's identity map and unit of work cost 2-3x
         query = select(JobRow.__table__).where(JobRow.id == job_id)
-        with db_errors(), self._engine.connect() as conn:
+        with db_errors(), self._reader.connect() as conn:
             row = conn.execute(query).first()
         return None if row is None else _job(row)
 
@@ -344,7 +345,7 @@ class JobStore:
                 read_at = time.monotonic()
                 query = (select(JobRow.created_at, JobRow.id).where(JobRow.status == JobStatus.QUEUED.value)
                          .order_by(JobRow.created_at, JobRow.id))
-                with db_errors(), self._engine.connect() as conn:
+                with db_errors(), self._reader.connect() as conn:
                     snapshot = (read_at, [(created, id_) for created, id_ in conn.execute(query)])
                 with self._queue_lock:
                     self._queue = snapshot
