@@ -62,7 +62,10 @@ def rotation_smoothness(q: torch.Tensor) -> torch.Tensor:
 
 def rotation_acceleration(q: torch.Tensor) -> torch.Tensor:
     """q (T, ..., 4) unit -> () mean |w_{t+1} - w_t|^2 with w_t the vector part of q_t^-1 q_{t+1}
-    (half the rotation angle times the axis), sign-corrected to w >= 0."""
+    (half the rotation angle times the axis), sign-corrected to w >= 0; 0 for fewer than 3 frames (a two-frame
+    clip fits one frame, whose acceleration an empty mean would make NaN)."""
+    if q.shape[0] < 3:
+        return q.new_zeros(())
     rel = quat_mul(quat_conj(q[:-1]), q[1:])
     rel = rel * torch.where(rel[..., 3:] < 0, -1.0, 1.0)
     w = rel[..., :3]

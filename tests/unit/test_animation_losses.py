@@ -61,6 +61,7 @@ def test_temporal_priors():
     flip[2] = -flip[2]  # q and -q are the same rotation
     assert abs(float(losses.rotation_smoothness(flip[:, None])) - theta ** 2) < 1e-5
     assert float(losses.rotation_acceleration(flip[:, None])) < 1e-10
+    assert float(losses.rotation_acceleration(step[:2, None])) == 0.0  # two frames have no acceleration (not NaN)
     x = torch.as_tensor(rng.normal(size=(3, 2)), dtype=torch.float32)
     assert float(losses.charbonnier(torch.zeros(3, 2), 1.0).abs().max()) == 0.0
     assert torch.all(losses.charbonnier(x, 1.0) <= x.norm(dim=-1))

@@ -65,6 +65,15 @@ def test_progress_and_cancellation(tmp_path):
     assert time.perf_counter() - t0 < 30
 
 
+def test_two_frame_clip(tmp_path):
+    """The shortest clip animate accepts: one frame to fit, which has no acceleration term."""
+    case = tube_case(seconds=0.2)
+    write_video(tmp_path / "clip.mp4", render_case(case, 256), case.motion.fps)
+    motion, report = animate(case.mesh, case.rig, tmp_path / "clip.mp4", camera="front", config=SMALL)
+    assert motion.num_frames == 2 and np.isfinite(motion.rotations).all()
+    assert all(np.isfinite(v) for v in report["loss_curves"]["total"])
+
+
 def test_auto_camera_picks_and_refines_the_view():
     case = tube_case(seconds=0.2)
     V = case.mesh.vertices.astype(np.float32)  # the tube is already centred with longest side 1
