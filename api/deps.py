@@ -11,7 +11,8 @@ from api.problems import Problem
 LOCAL_TENANT = "local"
 
 
-def backend(request: Request):
+async def backend(request: Request):
+    # async: FastAPI runs a plain-def dependency in the threadpool, a thread hop on every request
     return request.app.state.backend
 
 
@@ -28,9 +29,10 @@ async def tenant(request: Request, be=Depends(backend)) -> str:
         if found is None:
             raise Problem("unauthorized", "the API key is not valid", headers={"WWW-Authenticate": "Bearer"})
         tenant_id = found.id
-    wait = request.app.state.rate_limiter.acquire(tenant_id)
+    limiter = request.app.state.rate_limiter
+    wait = await run_in_threadpool(limiter.acquire, tenant_id) if limiter.remote else limiter.acquire(tenant_id)
     if wait > 0:
         retry = max(1, int(wait + 0.999))
-        raise Problem("rate_limited", f"at most {request.app.state.rate_limiter.rate:g} requests per second",
+        raise Problem("rate_limited", f"at most {limiter.rate:g} requests per second",
                       headers={"Retry-After": str(retry)}, retry_after=retry)
     return tenant_id

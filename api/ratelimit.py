@@ -31,6 +31,11 @@ class RateLimiter:
 
             self._script = redis.Redis.from_url(redis_url, socket_timeout=1, socket_connect_timeout=1).register_script(_LUA)
 
+    @property
+    def remote(self) -> bool:
+        """Whether acquire() talks to Redis (blocking I/O: call it off the event loop)."""
+        return self._script is not None and self.rate > 0
+
     def acquire(self, tenant: str) -> float:
         """0 if the request may proceed, else the seconds to wait before the next one."""
         if self.rate <= 0:

@@ -54,7 +54,10 @@ def pct(values: list[float], q: float) -> float:
     return ordered[min(len(ordered) - 1, int(round(q * (len(ordered) - 1))))] if ordered else float("nan")
 
 
-async def drive(url: str, rate: float, seconds: float, submit_share: float, timeout_s: float) -> dict:
+async def drive(url: str, rate: float, seconds: float, submit_share: float, timeout_s: float,
+                warmup_s: float = 0.0) -> dict:
+    """Offer ``rate`` requests/s for ``warmup_s`` (not recorded: connection pools fill, caches load), then for
+    ``seconds`` (recorded)."""
     # the upload (multipart) goes through httpx; the measured requests through the lean client
     async with httpx.AsyncClient(base_url=url, timeout=timeout_s) as setup:
         up = await setup.post("/v1/uploads", files={"file": ("cube.obj", CUBE_OBJ)})
@@ -71,7 +74,7 @@ async def drive(url: str, rate: float, seconds: float, submit_share: float, time
     errors: dict[str, int] = {}
     rng = random.Random(0)
 
-    async def one(kind: str) -> None:
+    async def one(kind: str, record: bool) -> None:
         t = time.perf_counter()
         try:
             if kind == "submit":
@@ -85,22 +88,27 @@ async def drive(url: str, rate: float, seconds: float, submit_share: float, time
             status = str(r.status_code)
         except (OSError, asyncio.TimeoutError, httptools.HttpParserError) as exc:
             ok, status = False, type(exc).__name__
-        lat[kind].append((time.perf_counter() - t) * 1000)
-        if not ok:
-            errors[f"{kind} {status}"] = errors.get(f"{kind} {status}", 0) + 1
+        if record:
+            lat[kind].append((time.perf_counter() - t) * 1000)
+            if not ok:
+                errors[f"{kind} {status}"] = errors.get(f"{kind} {status}", 0) + 1
 
+    async def offer(seconds: float, record: bool) -> float:
+        tasks = []
+        start = time.perf_counter()
+        for i in range(int(rate * seconds)):
+            delay = start + i / rate - time.perf_counter()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            tasks.append(asyncio.create_task(one("submit" if rng.random() < submit_share else "poll", record)))
+        await asyncio.gather(*tasks)
+        return time.perf_counter() - start
+
+    await offer(warmup_s, record=False)
     total = int(rate * seconds)
-    tasks = []
-    start = time.perf_counter()
-    for i in range(total):
-        delay = start + i / rate - time.perf_counter()
-        if delay > 0:
-            await asyncio.sleep(delay)
-        tasks.append(asyncio.create_task(one("submit" if rng.random() < submit_share else "poll")))
-    await asyncio.gather(*tasks)
-    wall = time.perf_counter() - start
+    wall = await offer(seconds, record=True)
     await client.close()
-    return {"lat": lat, "errors": errors, "wall": wall, "total": total}
+    return {"lat": lat, "errors": errors, "wall": wall, "total": total, "sent": total + int(rate * warmup_s) + 1}
 
 
 def main() -> int:
@@ -111,6 +119,7 @@ def main() -> int:
     ap.add_argument("--timeout", type=float, default=10)
     ap.add_argument("--production", action="store_true", help="Redis + PostgreSQL instead of the embedded stores")
     ap.add_argument("--api-processes", type=int, default=1, help="`serve --api-processes`")
+    ap.add_argument("--warmup", type=float, default=3, help="seconds of the same load before measuring (not recorded)")
     args = ap.parse_args()
     seconds = min(args.seconds, 120)
     with tempfile.TemporaryDirectory(prefix="p3d-load-") as tmp, contextlib.ExitStack() as stack:
@@ -129,18 +138,20 @@ def main() -> int:
         stack.callback(service.stop)
         service.wait_ready()
         cpu0, client0 = cpu_seconds(service.proc.pid), time.process_time()
-        res = uvloop.run(drive(service.url, args.rate, seconds, args.submit_share, args.timeout))
+        res = uvloop.run(drive(service.url, args.rate, seconds, args.submit_share, args.timeout, args.warmup))
         cpu, client = cpu_seconds(service.proc.pid) - cpu0, time.process_time() - client0
         load = os.getloadavg()[0]
     done = sum(len(v) for v in res["lat"].values())
     mode = "production (Redis + PostgreSQL)" if args.production else "embedded (SQLite + filesystem broker)"
-    print(f"load: {mode}, offered {args.rate:g} req/s for {seconds:g} s = {res['total']} requests "
+    print(f"load: {mode}, {args.api_processes} API process(es), {args.warmup:g} s warm-up, then offered "
+          f"{args.rate:g} req/s for {seconds:g} s = {res['total']} requests "
           f"({args.submit_share:.0%} submit), answered in {res['wall']:.1f} s -> {done / res['wall']:.1f} req/s")
     for kind, values in res["lat"].items():
         print(f"  {kind:6s} n={len(values):5d}  median {pct(values, 0.5):7.1f} ms  p99 {pct(values, 0.99):7.1f} ms  "
               f"max {max(values, default=float('nan')):7.1f} ms")
-    print(f"  server CPU: {cpu:.1f} s for {done} requests = {cpu / max(done, 1) * 1000:.1f} ms/request "
-          f"(one core sustains ~{done / max(cpu, 1e-9):.0f} req/s); load client CPU {client:.1f} s; "
+    sent = res["sent"]  # CPU is counted over the warm-up too
+    print(f"  server CPU: {cpu:.1f} s for {sent} requests = {cpu / max(sent, 1) * 1000:.1f} ms/request "
+          f"(one core sustains ~{sent / max(cpu, 1e-9):.0f} req/s); load client CPU {client:.1f} s; "
           f"load average {load:.1f} on {os.cpu_count()} cores")
     n_err = sum(res["errors"].values())
     print(f"  errors: {n_err}" + (f" {res['errors']}" if n_err else ""))
