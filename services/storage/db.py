@@ -8,9 +8,12 @@ reads in autocommit (``reader()``). Both pools hold as many connections as the A
 """
 from __future__ import annotations
 
+import fcntl
+import os
+import threading
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from typing import Any
 
 from sqlalchemy import Engine, create_engine, event
@@ -62,6 +65,42 @@ def reader(engine: Engine) -> Engine:
 def writer(engine: Engine) -> Engine:
     """The same pool, beginning write transactions with BEGIN IMMEDIATE on SQLite (no effect elsewhere)."""
     return engine.execution_options(**{_SQLITE_BEGIN: "IMMEDIATE"})
+
+
+class SqliteWriteLock:
+    """Serialises the write transactions of every process on one SQLite file: a thread lock, then an flock on the
+    sibling ``{database}.write.lock``. SQLite's own busy handler polls with sleeps growing to 100 ms, which with
+    several API processes writing shows up as 100 ms stalls; the kernel wakes an flock waiter when the holder lets
+    go. Where the lock file cannot be opened (no directory), writes go ahead unlocked and fail on connecting."""
+
+    def __init__(self, database: str) -> None:
+        self._path = f"{database}.write.lock"
+        self._thread = threading.Lock()
+        self._fd: int | None = None
+        self._pid = 0  # an flock is shared by a forked child: reopen the file in each process
+
+    @contextmanager
+    def held(self) -> Iterator[None]:
+        with self._thread:
+            if self._fd is None or self._pid != os.getpid():
+                try:
+                    self._fd, self._pid = os.open(self._path, os.O_RDWR | os.O_CREAT, 0o644), os.getpid()
+                except OSError:
+                    yield
+                    return
+            fcntl.flock(self._fd, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(self._fd, fcntl.LOCK_UN)
+
+
+def write_lock(engine: Engine):
+    """A context manager factory held around every write transaction: SqliteWriteLock(...).held on a SQLite file,
+    else one that does nothing (PostgreSQL's row locks need no help)."""
+    if engine.dialect.name == "sqlite" and engine.url.database:
+        return SqliteWriteLock(engine.url.database).held
+    return nullcontext
 
 
 def _ping_if_idle(engine: Engine):

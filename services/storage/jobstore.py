@@ -24,18 +24,18 @@ from collections.abc import Callable, Iterator
 import bisect
 import threading
 import time
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from datetime import datetime, timedelta
 from typing import Any, TypeVar
 
-from sqlalchemy import and_, delete, func, or_, select, text
+from sqlalchemy import String, and_, delete, func, or_, select, text, type_coerce
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from services.storage import page_tokens
 from services.storage.api_keys import display_prefix, generate_key, hash_key
 from services.storage.clock import Clock, utc_now
-from services.storage.db import db_errors, make_engine, reader, writer
+from services.storage.db import db_errors, make_engine, reader, write_lock, writer
 from services.storage.errors import ActiveJobLimit, VersionMismatch
 from services.storage.filenames import sanitize_filename
 from services.storage.ids import new_id
@@ -76,14 +76,17 @@ class JobStore:
         self._engine = make_engine(database_url)
         self._reader = reader(self._engine)  # every read below is one statement: autocommit is safe
         self._writer = writer(self._engine)
+        self._write_lock = write_lock(self._engine)
         self._clock = clock
         # (job type, history) -> (monotonic time, mean run seconds or None): ETAs are estimates, and every status read of a
         # queued job needs one, so the history query runs at most every RUN_MEAN_TTL_S per type and process
         self._run_means: dict[tuple[str, int], tuple[float, float | None]] = {}
         self._run_means_lock = threading.Lock()
         self._has_keys: tuple[float, bool] | None = None  # (monotonic time, answer) of has_api_keys
-        # (monotonic time, sorted (created_at, id) of the queued jobs) for queue_position(max_age_s=...)
-        self._queue: tuple[float, list[tuple[datetime, str]]] | None = None
+        # (monotonic time, sorted (created_at as stored, id) of the queued jobs) for queue_position(max_age_s=...)
+        self._queue: tuple[float, list[tuple[Any, str]]] | None = None
+        impl = JobRow.created_at.type.dialect_impl(self._engine.dialect)
+        self._stored_time = impl.bind_processor(self._engine.dialect) or (lambda t: t)
         self._queue_lock = threading.Lock()
 
     def close(self) -> None:
@@ -91,7 +94,8 @@ class JobStore:
 
     @contextmanager
     def _tx(self, write: bool = False) -> Iterator[Session]:
-        with db_errors(), Session(self._writer if write else self._reader, expire_on_commit=False) as session:
+        with (self._write_lock() if write else nullcontext()), db_errors(), \
+                Session(self._writer if write else self._reader, expire_on_commit=False) as session:
             with session.begin():
                 yield session
 
@@ -266,7 +270,7 @@ class JobStore:
             session.add(row)
         with self._queue_lock:
             if self._queue is not None:
-                bisect.insort(self._queue[1], (row.created_at, row.id))
+                bisect.insort(self._queue[1], (self._stored_time(row.created_at), row.id))
         return _job(row)
 
     def get_job(self, tenant_id: str, job_id: str) -> Job | None:
@@ -343,13 +347,14 @@ class JobStore:
                 snapshot = self._queue
             if snapshot is None or time.monotonic() - snapshot[0] >= max_age_s:
                 read_at = time.monotonic()
-                query = (select(JobRow.created_at, JobRow.id).where(JobRow.status == JobStatus.QUEUED.value)
-                         .order_by(JobRow.created_at, JobRow.id))
+                # times as stored (SQLite: fixed-width text), not parsed: thousands of rows a second otherwise
+                query = (select(type_coerce(JobRow.created_at, String), JobRow.id)
+                         .where(JobRow.status == JobStatus.QUEUED.value).order_by(JobRow.created_at, JobRow.id))
                 with db_errors(), self._reader.connect() as conn:
-                    snapshot = (read_at, [(created, id_) for created, id_ in conn.execute(query)])
+                    snapshot = (read_at, [tuple(r) for r in conn.execute(query)])
                 with self._queue_lock:
                     self._queue = snapshot
-            return bisect.bisect_left(snapshot[1], (job.created_at, job.id))
+            return bisect.bisect_left(snapshot[1], (self._stored_time(job.created_at), job.id))
         query = select(func.count()).where(
             JobRow.status == JobStatus.QUEUED.value,
             or_(

@@ -519,6 +519,30 @@ def test_queue_position_and_eta(store: JobStore, clock: FakeClock) -> None:
     assert store.eta_seconds(job(store, first.id)) == 90  # from its own progress
 
 
+def test_queue_positions_from_a_snapshot(store: JobStore, clock: FakeClock) -> None:
+    """The API's cheap positions (max_age_s) agree with exact counts: read once, kept up to date by this store's
+    own submissions, dropped on its own changes; another process's changes show within max_age_s."""
+    tenant = store.create_tenant("a")
+    jobs = []
+    for _ in range(4):
+        clock.advance(seconds=1)
+        jobs.append(rig_job(store, tenant.id))
+    snap = [store.queue_position(j, max_age_s=60) for j in jobs]
+    assert snap == [store.queue_position(j) for j in jobs] == [0, 1, 2, 3]
+    clock.advance(seconds=1)
+    jobs.append(rig_job(store, tenant.id))  # added to the snapshot
+    assert store.queue_position(jobs[-1], max_age_s=60) == 4
+    assert store.start_stage(jobs[0].id, "skeleton")  # a change through this store: a fresh read
+    assert [store.queue_position(job(store, j.id), max_age_s=60) for j in jobs[1:]] == [0, 1, 2, 3]
+    other = JobStore(store._engine.url.render_as_string(hide_password=False))  # another process's store
+    try:
+        assert other.start_stage(jobs[1].id, "skeleton")
+        assert store.queue_position(job(store, jobs[4].id), max_age_s=60) == 3  # not seen yet
+        assert store.queue_position(job(store, jobs[4].id), max_age_s=0.0) == 2
+    finally:
+        other.close()
+
+
 def test_idempotency_keys(store: JobStore, clock: FakeClock) -> None:
     tenant, other = store.create_tenant("a"), store.create_tenant("b")
     body = {"status": "queued", "id": "j1", "outputs": [], "error": None}  # key order survives the round trip
