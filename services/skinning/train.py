@@ -28,7 +28,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import trimesh
 
 from services.data.shards import read_shard
 from services.skinning.predict import (

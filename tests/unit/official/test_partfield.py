@@ -3,7 +3,6 @@ helpers, and the tiny reference pair (``B_partfield_feats``), reproduced in floa
 9.5e-6 on features of magnitude ~20: float32 rounding; a float64 run of ours is 5.9e-6 from the reference)."""
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,8 +12,8 @@ import torch.nn.functional as F
 from services.official.skinning import PARTFIELD_PREFIX, partfield_config_from_state_dict
 from services.skinning.partfield import (PartField, PartFieldConfig, avg_voxelize, plane_texels, sample_triplane,
                                          scatter_planes, trilinear_devoxelize, voxel_coords)
+from tests.unit.official import FIX
 
-FIX = Path(__file__).resolve().parents[2] / "fixtures" / "puppeteer_compat"
 torch.set_num_threads(1)
 
 

@@ -18,10 +18,9 @@ from services.official.michelangelo import CheckpointError, load_shape_encoder, 
 from services.official.skeleton import (decode_official, denormalize, generate_official, load_official_skeleton,
                                         official_skeleton, pc_frame, postprocess_official, preprocess_mesh, rig_text,
                                         teacher_forced_logits)
+from tests.unit.official import ATOL, FIX
 
-FIX = Path(__file__).resolve().parents[2] / "fixtures" / "puppeteer_compat"
 TINY = FIX / "tiny" / "tiny_skeleton.pth"
-ATOL = 1e-5
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-from pathlib import Path
 
 import pytest
 import torch
@@ -17,9 +16,8 @@ from services.official.michelangelo import KNOWN_UNUSED, official_key_shapes
 from services.official.skeleton import ENCODER_PREFIX, TIED, expected_official_shapes, official_state_dict
 from services.skeleton.model import SkeletonModel, SkeletonModelConfig
 from services.skeleton.shape_encoder import ShapeEncoderConfig
+from tests.unit.official import FIX, SHARED
 
-FIX = Path(__file__).resolve().parents[2] / "fixtures" / "puppeteer_compat"
-SHARED = Path(__file__).resolve().parents[4] / "shared" / "reference" / "puppeteer_compat"
 
 
 def _manifest(name: str) -> dict:

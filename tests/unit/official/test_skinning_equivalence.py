@@ -9,19 +9,15 @@ reproduces ``B_weights`` from the reference PartField features, and with our Par
 3.8e-6; the features themselves: tests/unit/official/test_partfield.py)."""
 from __future__ import annotations
 
-import hashlib
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
 from services.official.skinning import load_official_skin, official_point_weights, official_vertex_weights
+from tests.unit.official import ATOL, FIX
 
-FIX = Path(__file__).resolve().parents[2] / "fixtures" / "puppeteer_compat"
-SHARED = Path(__file__).resolve().parents[4] / "shared" / "reference" / "puppeteer_compat"
 TINY = FIX / "tiny" / "tiny_skin_depth1.pth"
-ATOL = 1e-5
 
 
 @pytest.fixture(scope="module")
@@ -54,17 +50,6 @@ def case_a(model, z):
         w = model(t(z, "sample_points"), t(z, "bone_coor"), t(z, "graph_dist"), t(z, "valid_mask"),
                   part_feats=t(z, "partfield_feats_random").float(), shape=t(z, "shape_tokens"), trace=trace)
     return w, trace
-
-
-def test_fixture_copies_equal_the_shared_reference():
-    if not SHARED.is_dir():
-        pytest.skip("no ../shared beside the repo (a user's clone): the copies are what there is")
-    for rel in ("tiny/tiny_skin_depth1.pth", "skinning_vectors.npz",
-                "manifests/puppeteer_skin_w_diverse_pose_depth1.manifest.json",
-                "manifests/puppeteer_skin_w_diverse_pose_depth2.manifest.json",
-                "manifests/partfield_model_objaverse.manifest.json"):
-        a, b = (FIX / rel).read_bytes(), (SHARED / rel).read_bytes()
-        assert hashlib.sha256(a).digest() == hashlib.sha256(b).digest(), rel
 
 
 def test_loaded_config_is_the_tiny_official_one(model):

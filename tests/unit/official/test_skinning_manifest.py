@@ -8,7 +8,6 @@ uses (services.official.skinning); compared with the manifests the official clas
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import pytest
 import torch
@@ -18,8 +17,8 @@ from services.official.skinning import (load_official_skin_state_dict, official_
                                         to_official_state_dict)
 from services.skinning.model import SkinConfig, SkinningNet
 from services.skinning.partfield import PartField, PartFieldConfig
+from tests.unit.official import FIX
 
-FIX = Path(__file__).resolve().parents[2] / "fixtures" / "puppeteer_compat"
 
 
 def _manifest(name: str) -> dict:
