@@ -9,16 +9,24 @@ import time
 
 
 def stop_groups(procs: list[subprocess.Popen], grace_s: float, sig: int = signal.SIGTERM) -> None:
-    """Send ``sig`` to each live process's group, wait up to ``grace_s`` in all, then SIGKILL the groups left.
-    For a Celery worker SIGTERM is a warm shutdown (finish or requeue the current task; acks_late puts a killed
-    task back on the queue)."""
+    """Stop each live process, wait up to ``grace_s`` in all, then SIGKILL the groups left. SIGTERM goes to the
+    leader only: a Celery worker then shuts down warm (its pool children finish or requeue their tasks; signalled
+    directly they would die mid-task), `serve` stops its server processes and workers. Any other signal (SIGKILL)
+    goes to the whole group, so that no child is left running a task."""
     for p in procs:
         if p.poll() is None:
-            os.killpg(p.pid, sig)
+            if sig == signal.SIGTERM:
+                os.kill(p.pid, sig)
+            else:
+                os.killpg(p.pid, sig)
     deadline = time.monotonic() + grace_s
     for p in procs:
         try:
             p.wait(timeout=max(0.1, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
+            pass
+        try:  # the leader is gone or out of time: nothing of its group may outlive it
             os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
+        except ProcessLookupError:
+            pass
+        p.wait()
