@@ -10,18 +10,18 @@ notes §2.3). Input embedding of every position:
 
 Blocks use PyTorch SDPA attention and a per-layer KV cache ``[(k, v)] * n_layers`` with k, v (B, H, L, Dh).
 ``SkeletonModelConfig()`` is the CPU default (4 x 192, 72 joints, a 65-token prefix from a 64-latent encoder);
-``SkeletonModelConfig.opt350m()`` the official shape
-(24 layers x 1024, 16 heads, FFN 4096, ReLU, post-LN, dropout 0.1, Michelangelo shapevae-256 encoder, 101 joints).
-``SkeletonModelConfig.official()`` adds the options under which the *official* checkpoint's math is reproduced
+``SkeletonModelConfig.official()`` the official model (24 layers x 1024, 16 heads, FFN 4096, ReLU, post-LN,
+Michelangelo shapevae-256 encoder, 101 joints) with the options under which the *official* checkpoint's math is reproduced
 exactly (weights mapped by ``services.official.skeleton``): ``cond_head_proj`` (shape token 0, the CLS, has its own
 projection ``cond_head_proj``; the latents use ``cond_proj``), ``cond_norm=False``, ``tie_head`` (lm_head = token
 embedding), ``pos_offset=2`` (OPT's +2: the table has max_len + 2 rows and row i + 2 serves position i) and
 ``indicator_rows=101`` (official target-aware table: prefix row 0, token t >= 1 row 1 + (t - 1) // 4 while that row
-exists, no indicator for joint 101). The defaults keep our own checkpoints' behaviour (``from_dict``).
+exists, no indicator for joint 101); ``opt350m()`` is the same with dropout 0.1, for training. The defaults keep our
+own checkpoints' behaviour (``from_dict``).
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import torch
 import torch.nn.functional as F
@@ -58,8 +58,9 @@ class SkeletonModelConfig:
 
     @classmethod
     def opt350m(cls) -> "SkeletonModelConfig":
-        return cls(encoder=ShapeEncoderConfig.official(), d_model=1024, n_layers=24, n_heads=16, d_ff=4096,
-                   max_joints=101, dropout=0.1, post_ln=True, activation="relu")
+        """The official model to train: :meth:`official` with OPT's training dropout 0.1 (so a checkpoint trained
+        here maps onto the official file layout too)."""
+        return replace(cls.official(), dropout=0.1)
 
     @classmethod
     def official(cls, encoder: ShapeEncoderConfig | None = None, d_model: int = 1024, n_layers: int = 24,

@@ -45,7 +45,8 @@ def test_shape_encoder_shapes_and_official_config():
 def test_opt350m_shape():
     c = SkeletonModelConfig.opt350m()
     assert (c.n_layers, c.d_model, c.n_heads, c.d_ff, c.post_ln, c.activation) == (24, 1024, 16, 4096, True, "relu")
-    assert c.max_len == 663
+    assert c.max_len == 663 and c.dropout == 0.1
+    assert (c.cond_head_proj, c.tie_head, c.pos_offset) == (True, True, 2)  # trained in the official layout
 
 
 @pytest.mark.parametrize("post_ln", [False, True])
