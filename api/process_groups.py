@@ -6,6 +6,7 @@ import os
 import signal
 import subprocess
 import time
+from pathlib import Path
 
 
 def stop_groups(procs: list[subprocess.Popen], grace_s: float, sig: int = signal.SIGTERM) -> None:
@@ -30,3 +31,16 @@ def stop_groups(procs: list[subprocess.Popen], grace_s: float, sig: int = signal
         except ProcessLookupError:
             pass
         p.wait()
+
+
+def group_members(pgid: int) -> list[int]:
+    """The live (not zombie) pids of process group ``pgid``, read from /proc (Linux)."""
+    members = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue  # the process ended while we looked
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            members.append(int(stat.parent.name))
+    return members

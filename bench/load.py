@@ -28,6 +28,7 @@ import httpx
 import uvloop
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from api.process_groups import group_members  # noqa: E402
 from bench.http1 import Client  # noqa: E402
 from tests.e2e.service import Service  # noqa: E402
 
@@ -39,13 +40,12 @@ def cpu_seconds(pgid: int) -> float:
     """User + system CPU of the live processes of a process group (Linux /proc), to report the server's cost per
     request apart from contention: on a shared 2-core machine the wall-clock figures depend on whatever else runs."""
     total = 0.0
-    for stat in Path("/proc").glob("[0-9]*/stat"):
+    for pid in group_members(pgid):
         try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
         except OSError:
             continue
-        if int(fields[2]) == pgid:
-            total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
     return total
 
 

@@ -331,7 +331,7 @@ def rig_text(joints, bones, root: int) -> str:
 
 
 # -- mesh level ------------------------------------------------------------------------------------------------------
-def _marching_cubes(mesh: trimesh.Trimesh, resolution: int = 128, samples: int = 400_000,
+def marching_cubes_remesh(mesh: trimesh.Trimesh, resolution: int = 128, samples: int = 400_000,
                     seed: int = 0) -> trimesh.Trimesh:
     """Watertight remesh in the manner of demo.py's ``--apply_marching_cubes`` (mesh2sdf ``fix=True`` at 2^7 = 128,
     iso 2 / resolution, in the [-0.95, 0.95] frame): an unsigned distance on the grid's voxel centres, its exterior
@@ -365,11 +365,11 @@ def preprocess_mesh(mesh: trimesh.Trimesh, *, num_points: int = 8192, seed: int 
                     mc_resolution: int = 128) -> tuple[np.ndarray, np.ndarray]:
     """demo.py's preprocessing -> (pc_normal (N, 6) float32, transform_params (8,) float32).
 
-    Optional watertight remesh (:func:`_marching_cubes` at ``mc_resolution``^3), ``num_points`` seeded surface
+    Optional watertight remesh (:func:`marching_cubes_remesh` at ``mc_resolution``^3), ``num_points`` seeded surface
     samples with face normals rounded to fp16, ``normalize_to_unit_cube(0.9995)`` (bbox centre, max |c| = 0.9995;
     computed in fp16, as the reference's fp16-exact center and scale show), fp16 again; transform_params =
     [center(3), scale, pc_center(3), pc_scale] with pc_scale = longest bbox side + 1e-5."""
-    src = _marching_cubes(mesh, mc_resolution, seed=seed) if marching_cubes else mesh
+    src = marching_cubes_remesh(mesh, mc_resolution, seed=seed) if marching_cubes else mesh
     pts, face = trimesh.sample.sample_surface(src, num_points, seed=seed)
     p16 = pts.astype(np.float16)
     nrm = np.asarray(src.face_normals, dtype=np.float32)[face].astype(np.float16).astype(np.float32)

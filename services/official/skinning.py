@@ -38,6 +38,7 @@ import torch
 
 from services.official import michelangelo as mich
 from services.official.michelangelo import CheckpointError
+from services.official.skeleton import UNIT_CUBE_SCALE, marching_cubes_remesh
 from services.skinning.model import SkinConfig, SkinningNet
 from services.skinning.partfield import PartFieldConfig
 
@@ -45,7 +46,6 @@ MICH_PREFIX = "point_encoder."
 PARTFIELD_PREFIX = "point_embed.model."
 MAX_JOINTS = 70            # the official code's max_joints (slots)
 NUM_SAMPLES = 8192         # surface samples; main.py uses all of them as query points
-UNIT_CUBE = 0.9995         # normalize_to_unit_cube scale factor
 THRESHOLD = 0.35           # generate mode: weights below 0.35 x row max are zeroed
 PARTFIELD_HEADS_BY_DIM = {1024: 8, 32: 2}   # transformer heads cannot be read from shapes (full / compat tiny)
 
@@ -258,7 +258,7 @@ def load_official_skin_state_dict(sd: dict, device: str | torch.device = "cpu", 
 # SkinData generate-mode preprocessing and main.py post-processing
 
 
-def unit_cube(v: np.ndarray, scale: float = UNIT_CUBE) -> tuple[np.ndarray, float]:
+def unit_cube(v: np.ndarray, scale: float = UNIT_CUBE_SCALE) -> tuple[np.ndarray, float]:
     """(center (3,), factor) of normalize_to_unit_cube: centre at the bbox middle, largest |coord| -> ``scale``."""
     v = np.asarray(v, np.float64)
     center = (v.min(0) + v.max(0)) / 2
@@ -304,7 +304,7 @@ def official_point_inputs(samples: np.ndarray, normals: np.ndarray, vertices: np
     rng = np.random.default_rng(seed)
     q = np.arange(len(p)) if query_num is None or query_num >= len(p) else rng.choice(len(p), query_num, False)
     sample_points = np.concatenate([np.clip(p[q], -0.5, 0.5), nrm[q]], 1).astype(np.float32)
-    pw = p / np.abs(p).max() * UNIT_CUBE
+    pw = p / np.abs(p).max() * UNIT_CUBE_SCALE
     nn_ = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
     bone, dist, valid = bone_and_graph(j, parents, max(slots, len(parents)))
     return {"sample_points": sample_points, "pc_w_norm": np.concatenate([pw, nn_], 1).astype(np.float32),
@@ -370,11 +370,9 @@ def official_skin_weights(mesh, rig, model: SkinningNet, *, seed: int = 0, query
 
 def _watertight(mesh, seed: int = 0):
     """The watertight marching-cubes surface at 128^3 (shared with the skeleton side's demo.py preprocessing,
-    services.official.skeleton._marching_cubes); a mesh it cannot remesh samples its own surface."""
-    from services.official.skeleton import _marching_cubes
-
+    services.official.skeleton.marching_cubes_remesh); a mesh it cannot remesh samples its own surface."""
     try:
-        wt = _marching_cubes(mesh, 128, seed=seed)
+        wt = marching_cubes_remesh(mesh, 128, seed=seed)
         return wt if len(wt.faces) else mesh
     except Exception:  # noqa: BLE001 - degenerate input
         return mesh

@@ -1,26 +1,14 @@
 """`serve --api-processes 2`: several HTTP server processes share one job store, every one of them answers for
 every job, and stopping `serve` stops them all."""
 import os
-from pathlib import Path
 
 import httpx
 
+from api.process_groups import group_members
 from tests.e2e.service import Service
 
 CUBE_OBJ = (b"v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nv 0 0 1\nv 1 0 1\nv 1 1 1\nv 0 1 1\n"
             b"f 1 3 2\nf 1 4 3\nf 5 6 7\nf 5 7 8\nf 1 2 6\nf 1 6 5\nf 2 3 7\nf 2 7 6\nf 3 4 8\nf 3 8 7\nf 4 1 5\nf 4 5 8\n")
-
-
-def _group_members(pgid: int) -> list[int]:
-    members = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[2]) == pgid and fields[0] != "Z":
-            members.append(int(stat.parent.name))
-    return members
 
 
 def test_two_api_processes_serve_the_same_jobs(tmp_path):
@@ -40,7 +28,7 @@ def test_two_api_processes_serve_the_same_jobs(tmp_path):
                 assert c.get(f"/v1/jobs/{job_id}").json()["status"] == "queued"
         listed = s.client.get("/v1/jobs", params={"ids": ",".join(ids)}).json()["jobs"]
         assert sorted(j["id"] for j in listed) == sorted(ids)
-        assert len(_group_members(s.proc.pid)) >= 3  # serve's supervisor + 2 server processes
+        assert len(group_members(s.proc.pid)) >= 3  # serve's supervisor + 2 server processes
     finally:
         s.stop()
-    assert _group_members(s.proc.pid) == [] and os.path.exists(tmp_path / "data")
+    assert group_members(s.proc.pid) == [] and os.path.exists(tmp_path / "data")

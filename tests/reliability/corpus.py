@@ -10,7 +10,6 @@ from __future__ import annotations
 import io
 import json
 import struct
-import zipfile
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from tests.helpers_gltf import pack_glb
+from tests.helpers_zip import zip_bytes
 
 REPO = Path(__file__).resolve().parents[2]
 FISH_GLB = REPO / "examples" / "fish" / "fish.glb"
@@ -71,14 +71,6 @@ def png(width: int, height: int, idat: bytes) -> bytes:
 
     ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
     return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b"")
-
-
-def zipped(entries: dict[str, bytes]) -> bytes:
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
-        for name, data in entries.items():
-            zf.writestr(name, data)
-    return buf.getvalue()
 
 
 def zlib_bomb(raw_bytes: int) -> bytes:
@@ -176,11 +168,11 @@ def build() -> list[Item]:
              (MESH_INVALID, JOB)),
         Item("gzip_bomb_as_mesh", "bomb.obj.gz", b"\x1f\x8b\x08\x00" + zlib_bomb(64 << 20), (UNSUPPORTED,)),
         Item("zip_magic_then_garbage", "m.zip", b"PK\x03\x04" + zlib_bomb(32 << 20), (MESH_INVALID,)),
-        Item("zip_bomb_beside_a_model", "bomb.zip", zipped({"m.obj": CUBE_OBJ, "t.png": bytes(64 << 20)}),
+        Item("zip_bomb_beside_a_model", "bomb.zip", zip_bytes({"m.obj": CUBE_OBJ, "t.png": bytes(64 << 20)}),
              (MESH_INVALID,)),
-        Item("zip_path_traversal", "up.zip", zipped({"../../m.obj": CUBE_OBJ}), (MESH_INVALID,)),
-        Item("zip_of_two_models", "two.zip", zipped({"a.obj": CUBE_OBJ, "b.obj": CUBE_OBJ}), (MESH_INVALID,)),
-        Item("zip_of_a_model", "ok.zip", zipped({"dir/m.obj": CUBE_OBJ}), (JOB,)),
+        Item("zip_path_traversal", "up.zip", zip_bytes({"../../m.obj": CUBE_OBJ}), (MESH_INVALID,)),
+        Item("zip_of_two_models", "two.zip", zip_bytes({"a.obj": CUBE_OBJ, "b.obj": CUBE_OBJ}), (MESH_INVALID,)),
+        Item("zip_of_a_model", "ok.zip", zip_bytes({"dir/m.obj": CUBE_OBJ}), (JOB,)),
         Item("png_as_video", "clip.mp4", png(64, 64, zlib.compress(b"\0" * (64 * 193))), (UNSUPPORTED,)),
         Item("jpeg_as_video", "clip.mp4", b"\xff\xd8\xff\xe0\x00\x10JFIF\x00" + b"\0" * 200, (UNSUPPORTED,)),
         Item("mp4_claims_2_hours", "long.mp4", video(64, 64, 3, last_pts_s=7200), (CLIP_TOO_LONG,)),

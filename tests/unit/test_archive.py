@@ -1,7 +1,5 @@
 """Zip uploads of a model with its materials: unpacked safely, read with the materials they carry."""
 import io
-import stat
-import zipfile
 
 import numpy as np
 import pytest
@@ -9,6 +7,7 @@ from PIL import Image
 
 from services.assets.archive import unpacked_model
 from services.assets.errors import AssetError
+from tests.helpers_zip import zip_bytes
 
 CUBE_OBJ = ("mtllib cube.mtl\nusemtl skin\n" + "".join(f"v {x} {y} {z}\n" for x in (0, 1) for y in (0, 1) for z in (0, 1))
             + "vt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\n"
@@ -24,13 +23,7 @@ def png(rgb=(200, 40, 30)) -> bytes:
 
 
 def make_zip(path, entries: dict[str, bytes], symlink: str | None = None) -> None:
-    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as zf:
-        for name, data in entries.items():
-            zf.writestr(name, data)
-        if symlink:
-            info = zipfile.ZipInfo(symlink)
-            info.external_attr = (stat.S_IFLNK | 0o777) << 16
-            zf.writestr(info, "/etc/passwd")
+    path.write_bytes(zip_bytes(entries, symlink))
 
 
 def textured_cube_zip(tmp_path):

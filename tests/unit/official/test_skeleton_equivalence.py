@@ -147,10 +147,10 @@ def test_preprocess_mesh(z):
 
 
 def test_marching_cubes_remesh_keeps_one_closed_outer_shell_with_outward_normals():
-    from services.official.skeleton import _marching_cubes
+    from services.official.skeleton import marching_cubes_remesh
     box = trimesh.creation.box((1.0, 2.0, 0.5))
     inner = trimesh.creation.box((0.3, 0.3, 0.3)).apply_translation((0, 0.2, 0))
-    mc = _marching_cubes(trimesh.util.concatenate([box, inner]), resolution=48, samples=20_000)
+    mc = marching_cubes_remesh(trimesh.util.concatenate([box, inner]), resolution=48, samples=20_000)
     assert mc.is_watertight and len(mc.split()) == 1  # the inner shell is gone
     offset = (2 / 48) / 0.95  # the iso level, in the mesh frame (longest side 2 -> 1.9)
     assert np.allclose(mc.extents, box.extents + 2 * offset, atol=0.05)
