@@ -4,8 +4,9 @@ Grammar (:func:`allowed_tokens`), applied to the logits at every step k (k = tok
 j = k // 4 is being written, slot k mod 4):
 
 - slot x: a coordinate token; EOS too once ``min_joints`` (2) joints exist; only EOS once ``max_joints`` exist;
-- slots y, z: a coordinate token; joint 1's z may not repeat joint 0's bins (so at least two distinct joints, hence
-  at least one bone after the merge step);
+- slots y, z: a coordinate token; a joint's z may not complete the bins of an earlier joint (no exact duplicates, so
+  at least two distinct joints, hence at least one bone after the merge step, and no step is spent on a joint the
+  merge would drop);
 - slot parent: joint 0 takes value 0 (the **root, deterministic**: the first joint and only it); joint j >= 1 takes
   values 1..j (a parent among the joints already generated).
 
@@ -48,8 +49,11 @@ def allowed_tokens(generated: list[int], max_joints: int, min_joints: int = MIN_
         mask[EOS] = j >= max(min_joints, 1)
     elif slot in (1, 2):
         mask[OFFSET:OFFSET + N_BINS] = True
-        if slot == 2 and j == 1 and generated[4:6] == generated[0:2]:
-            mask[generated[2]] = False  # joint 1 must differ from the root
+        if slot == 2:  # no joint may repeat an earlier one's bins (the merge step would drop it)
+            xy = generated[4 * j:4 * j + 2]
+            for i in range(j):
+                if generated[4 * i:4 * i + 2] == xy:
+                    mask[generated[4 * i + 2]] = False
     else:
         if j == 0:
             mask[OFFSET] = True

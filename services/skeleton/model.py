@@ -36,7 +36,9 @@ KVCache = list[tuple[torch.Tensor, torch.Tensor]]
 @dataclass
 class SkeletonModelConfig:
     # CPU default: 64 latents (65 shape tokens) keep the decoder context short on 2 cores; official 256 (257).
-    encoder: ShapeEncoderConfig = field(default_factory=lambda: ShapeEncoderConfig(num_latents=64))
+    # Point-anchored latents: with learned queries a small decoder trained briefly ignored the shape (skeleton-v1).
+    encoder: ShapeEncoderConfig = field(default_factory=lambda: ShapeEncoderConfig(num_latents=64,
+                                                                                   point_queries=True))
     d_model: int = 192
     n_layers: int = 4
     n_heads: int = 6
@@ -50,6 +52,10 @@ class SkeletonModelConfig:
     # LayerNorm on the shape tokens before cond_proj (fixes the prefix scale whatever the encoder's output scale);
     # skeleton-v1 was trained without it, and checkpoints without the key load with False
     cond_norm: bool = True
+    # training-only head on the latent shape tokens: each point-anchored latent regresses the offset from its anchor
+    # to the nearest GT bone (train.py). It stands in for the pretrained encoder the paper has and we do not: without
+    # it the decoder learned to flatten the shape tokens to a constant in its first minutes (condition ignored).
+    bone_head: bool = True
     # official-checkpoint options (defaults = our models; see the module docstring)
     cond_head_proj: bool = False   # separate projection for shape token 0 (CLS)
     tie_head: bool = False         # head.weight is tok_emb.weight
@@ -70,7 +76,8 @@ class SkeletonModelConfig:
         shapevae-256 encoder, with the official embedding / head conventions. Dropout 0 (inference)."""
         return cls(encoder=encoder or ShapeEncoderConfig.official(), d_model=d_model, n_layers=n_layers,
                    n_heads=n_heads, d_ff=d_ff, max_joints=max_joints, dropout=0.0, post_ln=True, activation="relu",
-                   cond_norm=False, cond_head_proj=True, tie_head=True, pos_offset=2, indicator_rows=indicator_rows)
+                   cond_norm=False, bone_head=False, cond_head_proj=True, tie_head=True, pos_offset=2,
+                   indicator_rows=indicator_rows)
 
     @property
     def n_indicator_rows(self) -> int:
@@ -91,7 +98,8 @@ class SkeletonModelConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "SkeletonModelConfig":
         d = dict(d)
-        d.setdefault("cond_norm", False)  # checkpoints older than the option
+        d.setdefault("cond_norm", False)  # checkpoints older than the options
+        d.setdefault("bone_head", False)
         d["encoder"] = ShapeEncoderConfig(**d["encoder"])
         return cls(**d)
 
@@ -162,6 +170,7 @@ class SkeletonModel(nn.Module):
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layers))
         self.ln_f = nn.Identity() if cfg.post_ln else nn.LayerNorm(D)
         self.head = nn.Linear(D, cfg.vocab_size, bias=False)
+        self.bone_head = nn.Linear(cfg.encoder.width, 3) if cfg.bone_head else None
         for name, m in self.named_modules():
             if name.startswith("encoder"):
                 continue
@@ -217,10 +226,11 @@ class SkeletonModel(nn.Module):
             new.append(kv)
         return self.head(self.ln_f(x)), new
 
-    def forward(self, points, normals, tokens, indicators, prefix_indicator, targets=None):
+    def forward(self, points, normals, tokens, indicators, prefix_indicator, targets=None, bone_targets=None):
         """Teacher forcing. points/normals (B, N, 3); tokens (B, T) starting with BOS, PAD-padded; indicators (B, T);
         prefix_indicator (B,). Returns logits (B, T, V) (position t predicts token t + 1) and, when ``targets``
-        (B, T) is given (PAD = ignored), the mean cross-entropy."""
+        (B, T) is given (PAD = ignored), the mean cross-entropy; with ``bone_targets`` (B, num_latents, 3) (the
+        anchor-to-bone offsets) also the bone head's smooth-L1 loss: (logits, ce, bone)."""
         shape = self.encode(points, normals)
         x = torch.cat([self.embed_prefix(shape, prefix_indicator), self.embed_tokens(tokens, indicators)], dim=1)
         logits, _ = self.run(x)
@@ -228,7 +238,9 @@ class SkeletonModel(nn.Module):
         if targets is None:
             return logits
         loss = F.cross_entropy(logits.reshape(-1, logits.shape[-1]).float(), targets.reshape(-1), ignore_index=PAD)
-        return logits, loss
+        if bone_targets is None:
+            return logits, loss
+        return logits, loss, F.smooth_l1_loss(self.bone_head(shape[:, 1:]), bone_targets, beta=0.02)
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())

@@ -5,7 +5,10 @@ Layout, as the ``shapevae-256`` "aligned shape latents" encoder used by Puppetee
 1. :class:`FourierEmbedder`: xyz -> [xyz, sin(2^k xyz), cos(2^k xyz)] for k = 0..num_freqs-1 (``include_pi`` false),
    3 x (2 x 8 + 1) = 51 dims; the 3 normal components are appended raw (54) and a Linear maps to ``width``.
 2. ``num_latents + 1`` learned queries (one "shape embed" CLS + the latents) read the points through **one**
-   cross-attention block, then ``self_layers`` self-attention blocks (pre-LN, GELU MLP x 4), then ``ln_post``.
+   cross-attention block (with ``point_queries`` the latent queries are instead the embeddings of ``num_latents``
+   farthest-point samples of the input, as 3DShape2VecSet: each latent starts anchored at a place on the surface,
+   which a small model trained from scratch needs to tell shapes apart; the CLS query stays learned), then
+   ``self_layers`` self-attention blocks (pre-LN, GELU MLP x 4), then ``ln_post``.
 3. CLS (index 0) is returned as is. The latents go through the KL bottleneck at its **posterior mode**
    (``pre_kl``: width -> 2 x embed_dim, keep the mean; ``post_kl``: embed_dim -> width; deterministic) and
    ``decoder_layers`` more self-attention blocks (the official 16-layer "decoder"). ``embed_dim = 0`` skips the
@@ -54,6 +57,7 @@ class ShapeEncoderConfig:
     mlp_ratio: int = 4
     qkv_bias: bool = False
     init_scale: float = 0.25
+    point_queries: bool = False  # latent queries = embedded farthest-point samples (official: learned)
 
     @classmethod
     def official(cls) -> "ShapeEncoderConfig":
@@ -72,6 +76,21 @@ def to_encoder_frame(xyz: torch.Tensor, max_abs: float = 0.9995) -> torch.Tensor
     center = (lo + hi) / 2
     extent = (hi - center).amax(dim=-1, keepdim=True).clamp_min(1e-12)
     return (xyz - center) * (max_abs / extent)
+
+
+def farthest_point_indices(points: torch.Tensor, k: int) -> torch.Tensor:
+    """(B, N, 3) -> (B, k) int64 indices of a farthest-point sample, deterministic: it starts at the point farthest
+    from the cloud's centroid (k <= N)."""
+    B, N, _ = points.shape
+    idx = torch.empty(B, k, dtype=torch.long, device=points.device)
+    rows = torch.arange(B, device=points.device)
+    dist = (points - points.mean(dim=1, keepdim=True)).square().sum(-1)  # (B, N)
+    for i in range(k):
+        idx[:, i] = dist.argmax(dim=1)
+        picked = points[rows, idx[:, i]]  # (B, 3)
+        d = (points - picked[:, None]).square().sum(-1)
+        dist = d if i == 0 else torch.minimum(dist, d)
+    return idx
 
 
 class FourierEmbedder(nn.Module):
@@ -153,7 +172,8 @@ class ShapeEncoder(nn.Module):
         self.fourier = FourierEmbedder(cfg.num_freqs, cfg.include_pi)
         in_dim = self.fourier.out_dim + (3 if cfg.use_normals else 0)
         self.input_proj = nn.Linear(in_dim, cfg.width)
-        self.query = nn.Parameter(torch.randn(1 + cfg.num_latents, cfg.width) * 0.02)
+        # learned queries: CLS + latents, or only CLS when the latents start from farthest-point samples
+        self.query = nn.Parameter(torch.randn(1 if cfg.point_queries else 1 + cfg.num_latents, cfg.width) * 0.02)
         self.cross = CrossBlock(cfg.width, cfg.heads, cfg.qkv_bias, cfg.mlp_ratio)
         self.self_blocks = nn.ModuleList(
             SelfBlock(cfg.width, cfg.heads, cfg.qkv_bias, cfg.mlp_ratio) for _ in range(cfg.self_layers))
@@ -200,6 +220,11 @@ class ShapeEncoder(nn.Module):
             normals = None if normals is None else normals[None]
         data = self.embed(points, normals)
         x = self.query[None].expand(points.shape[0], -1, -1)
+        if self.cfg.point_queries:
+            with torch.no_grad():
+                idx = farthest_point_indices(points, self.cfg.num_latents)
+            anchors = torch.gather(data, 1, idx[..., None].expand(-1, -1, data.shape[-1]))
+            x = torch.cat([x, anchors], dim=1)
         x = self.cross(x, data)
         for blk in self.self_blocks:
             x = blk(x)

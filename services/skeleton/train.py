@@ -13,8 +13,15 @@ folder of shards). Per step, each sampled shape:
    ``train_points``, canonical hierarchical order (services.skeleton.ordering), then with probability r(progress)
    (eq. 4; progress = elapsed / budget, or step / steps) a random joint-group order with target-aware indicators.
 
-Loss: next-token cross-entropy over the skeleton tokens (BOS excluded as a target, EOS included). AdamW, linear
-warm-up then cosine decay to 10 %. Outputs in ``--out``: ``model.pt`` ({"config", "state_dict", "meta"}), ``ckpt.pt``
+Inputs: ``token_noise`` (default 15 %) of the teacher-forced x/y/z input tokens are replaced by random bins (targets
+stay clean), so the next joint cannot be guessed from the previous ones alone. Loss: next-token cross-entropy over
+the skeleton tokens (BOS excluded as a target, EOS included), plus, for models with ``bone_head``, ``bone_weight`` x
+the bone head's smooth-L1 loss: each point-anchored shape latent regresses the offset from its anchor to the nearest
+GT bone. Both keep the shape tokens informative; without them the encoder's output collapsed to the same tokens for
+every shape within minutes (across-shape std 0.78 at init, 0.018 after 600 steps) and the decoder learned the joint
+marginals only (skeleton-v1). The validation log has the loss with each skeleton conditioned on another shape
+(``val_loss_swapped``): its gap to ``val_loss`` is how much the decoder reads the shape. AdamW, linear warm-up then
+cosine decay to 10 %. Outputs in ``--out``: ``model.pt`` ({"config", "state_dict", "meta"}), ``ckpt.pt``
 (model + optimiser + RNG + history, for ``--resume``), ``loss.csv`` / ``loss.json`` (the loss curve; a PNG is drawn
 only when matplotlib is importable, which it is not in this image).
 """
@@ -28,6 +35,7 @@ import math
 import random
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 from pathlib import Path
 
 import numpy as np
@@ -39,8 +47,8 @@ from services.data.shards import read_shard
 from services.rig.kinematics import pose_vertices
 from services.skeleton.model import SkeletonModel, SkeletonModelConfig
 from services.skeleton.ordering import build_sequence, canonicalize, random_group_order, shuffle_probability
-from services.skeleton.shape_encoder import to_encoder_frame
-from services.skeleton.tokenizer import PAD
+from services.skeleton.shape_encoder import farthest_point_indices, to_encoder_frame
+from services.skeleton.tokenizer import N_BINS, OFFSET, PAD
 
 
 @dataclass
@@ -56,6 +64,8 @@ class TrainConfig:
     geo_p: float = 0.5
     yaw_deg: float = 15.0
     shuffle: bool = True           # order randomisation + annealing (off: always hierarchical)
+    token_noise: float = 0.15      # share of input coordinate tokens replaced by random bins (targets unchanged)
+    bone_weight: float = 1.0       # weight of the bone head's loss (models with ``bone_head``)
     seed: int = 0
     ckpt_every_s: float = 300.0
     val_every: int = 200
@@ -139,8 +149,24 @@ def _reframe(points: np.ndarray, joints: np.ndarray):
     return out, np.clip((joints - c) * s, -0.5, 0.5)
 
 
-def make_example(item: Item, rng: np.random.Generator, cfg: TrainConfig, p_shuffle: float, augment: bool = True):
-    """Item -> (points (train_points, 6) float32, tokens (L,), indicators (L,), prefix indicator)."""
+class Example(NamedTuple):
+    """One teacher-forcing example: points (P, 6) float32 in the bbox frame, the target tokens (L,), indicators (L,),
+    the prefix indicator, the input tokens (L,) (the targets, corrupted by ``token_noise``) and the canonical tree
+    (joints (J, 3) in the bbox frame, parents (J,)) for the bone head's targets."""
+
+    points: np.ndarray
+    tokens: np.ndarray
+    indicators: np.ndarray
+    first: int
+    inputs: np.ndarray
+    joints: np.ndarray
+    parents: np.ndarray
+
+
+def make_example(item: Item, rng: np.random.Generator, cfg: TrainConfig, p_shuffle: float,
+                 augment: bool = True) -> Example:
+    """Item -> Example. With ``augment``, ``token_noise`` of the input x/y/z tokens are replaced by uniform random
+    bins: the decoder cannot copy the previous joints' coordinates blindly and has to read the shape."""
     points, joints = item.points, item.joints.astype(np.float64)
     if augment and item.skin_idx is not None and rng.random() < cfg.pose_p:
         points, joints = _pose(item, rng)
@@ -155,21 +181,54 @@ def make_example(item: Item, rng: np.random.Generator, cfg: TrainConfig, p_shuff
     cj, cp = canonicalize(joints, item.parents)
     perm = random_group_order(len(cj), rng, p_shuffle)
     tokens, ind, first = build_sequence(cj, cp, perm)
-    return points.astype(np.float32), tokens, ind, first
+    inputs = tokens
+    if augment and cfg.token_noise > 0:
+        t = np.arange(len(tokens))
+        coord = (t >= 1) & (t < len(tokens) - 1) & ((t - 1) % 4 < 3)
+        hit = coord & (rng.random(len(tokens)) < cfg.token_noise)
+        inputs = tokens.copy()
+        inputs[hit] = OFFSET + rng.integers(0, N_BINS, int(hit.sum()))
+    return Example(points.astype(np.float32), tokens, ind, first, inputs, cj.astype(np.float32), cp)
 
 
-def collate(examples, device) -> dict:
-    pts = torch.as_tensor(np.stack([e[0] for e in examples]), device=device)
-    L = max(len(e[1]) for e in examples)
+def bone_offsets(anchors: torch.Tensor, joints: torch.Tensor, parents: np.ndarray) -> torch.Tensor:
+    """anchors (K, 3), joints (J, 3), parents (J,) (-1 = root) -> (K, 3) offset from each anchor to the nearest point
+    of the skeleton's bones (to the nearest joint when there is no bone)."""
+    child = np.nonzero(parents >= 0)[0]
+    if len(child) == 0:
+        d = torch.cdist(anchors, joints).argmin(1)
+        return joints[d] - anchors
+    a, b = joints[parents[child]], joints[child]  # (S, 3) bone ends
+    ab = b - a
+    t = (((anchors[:, None] - a[None]) * ab[None]).sum(-1) / ab.square().sum(-1).clamp_min(1e-12)).clamp(0, 1)
+    nearest = a[None] + t[..., None] * ab[None]  # (K, S, 3)
+    k = (nearest - anchors[:, None]).norm(dim=-1).argmin(1)
+    return nearest[torch.arange(len(anchors)), k] - anchors
+
+
+def collate(examples: list[Example], device, anchors: int = 0) -> dict:
+    """Examples -> a padded batch; ``anchors`` > 0 adds ``bone_targets`` (B, anchors, 3): the offsets (x 2, about
+    encoder-frame units) from the encoder's farthest-point anchors to the GT bones."""
+    pts = torch.as_tensor(np.stack([e.points for e in examples]), device=device)
+    L = max(len(e.tokens) for e in examples)
     tok = np.full((len(examples), L), PAD, np.int64)
+    inp = np.full((len(examples), L), PAD, np.int64)
     ind = np.full((len(examples), L), -1, np.int64)
     for i, e in enumerate(examples):
-        tok[i, : len(e[1])] = e[1]
-        ind[i, : len(e[2])] = e[2]
-    tok, ind = torch.as_tensor(tok, device=device), torch.as_tensor(ind, device=device)
-    return {"points": to_encoder_frame(pts[..., :3]), "normals": pts[..., 3:], "tokens": tok[:, :-1],
-            "indicators": ind[:, :-1], "targets": tok[:, 1:],
-            "prefix": torch.as_tensor([e[3] for e in examples], device=device)}
+        tok[i, : len(e.tokens)] = e.tokens
+        ind[i, : len(e.indicators)] = e.indicators
+        inp[i, : len(e.inputs)] = e.inputs
+    tok, inp, ind = (torch.as_tensor(a, device=device) for a in (tok, inp, ind))
+    enc = to_encoder_frame(pts[..., :3])
+    batch = {"points": enc, "normals": pts[..., 3:], "tokens": inp[:, :-1],
+             "indicators": ind[:, :-1], "targets": tok[:, 1:],
+             "prefix": torch.as_tensor([e.first for e in examples], device=device)}
+    if anchors > 0:
+        idx = farthest_point_indices(enc, anchors)  # the encoder's own anchors (same function, same input)
+        batch["bone_targets"] = 2.0 * torch.stack([
+            bone_offsets(pts[i, idx[i], :3], torch.as_tensor(e.joints, device=device), e.parents)
+            for i, e in enumerate(examples)])
+    return batch
 
 
 def lr_at(step: int, progress: float, cfg: TrainConfig) -> float:
@@ -179,8 +238,10 @@ def lr_at(step: int, progress: float, cfg: TrainConfig) -> float:
 
 
 @torch.no_grad()
-def validation_loss(model: SkeletonModel, items: list[Item], cfg: TrainConfig, device) -> float:
-    """Teacher-forced CE in the canonical order, fixed seed and subsample, no augmentation."""
+def validation_loss(model: SkeletonModel, items: list[Item], cfg: TrainConfig, device, swap: bool = False) -> float:
+    """Teacher-forced CE in the canonical order, fixed seed and subsample, no augmentation. ``swap``: each skeleton
+    is conditioned on the next shape of its batch instead of its own; the gap to the plain loss is how much the
+    decoder reads the shape (0 = it ignores it)."""
     if not items:
         return float("nan")
     model.eval()
@@ -189,6 +250,8 @@ def validation_loss(model: SkeletonModel, items: list[Item], cfg: TrainConfig, d
     for i in range(0, len(items), cfg.batch_size):
         batch = collate([make_example(it, rng, cfg, 0.0, augment=False) for it in items[i:i + cfg.batch_size]],
                         device)
+        if swap:
+            batch["points"], batch["normals"] = batch["points"].roll(1, 0), batch["normals"].roll(1, 0)
         _, loss = model(batch["points"], batch["normals"], batch["tokens"], batch["indicators"], batch["prefix"],
                         batch["targets"])
         losses.append(float(loss))
@@ -207,7 +270,7 @@ def save_model(model: SkeletonModel, path: Path, meta: dict) -> None:
 
 
 def _write_curve(out: Path, history: list[dict]) -> None:
-    keys = ["step", "elapsed_s", "lr", "p_shuffle", "loss", "val_loss"]
+    keys = ["step", "elapsed_s", "lr", "p_shuffle", "loss", "bone_loss", "val_loss", "val_loss_swapped"]
     with open(out / "loss.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=keys)
         w.writeheader()
@@ -277,7 +340,8 @@ def train(data: str, out: str, cfg: TrainConfig, model_cfg: SkeletonModelConfig 
 
     model.train()
     last_ckpt = time.time()
-    running = []
+    running, running_bone = [], []
+    anchors = model_cfg.encoder.num_latents if model_cfg.bone_head else 0
     while progress() < 1.0:
         t0 = time.time()
         p = progress()
@@ -286,33 +350,42 @@ def train(data: str, out: str, cfg: TrainConfig, model_cfg: SkeletonModelConfig 
         for g in opt.param_groups:
             g["lr"] = lr
         batch = collate([make_example(items[i], rng, cfg, r) for i in rng.integers(0, len(items), cfg.batch_size)],
-                        device)
-        _, loss = model(batch["points"], batch["normals"], batch["tokens"], batch["indicators"], batch["prefix"],
-                        batch["targets"])
+                        device, anchors)
+        out = model(batch["points"], batch["normals"], batch["tokens"], batch["indicators"], batch["prefix"],
+                    batch["targets"], batch.get("bone_targets"))
+        loss = out[1]
+        total = loss + cfg.bone_weight * out[2] if anchors else loss
         opt.zero_grad(set_to_none=True)
-        loss.backward()
+        total.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
         step += 1
         elapsed += time.time() - t0
         running.append(loss.item())
+        if anchors:
+            running_bone.append(out[2].item())
         if step % cfg.log_every == 0:
             rec = {"step": step, "elapsed_s": round(elapsed, 1), "lr": lr, "p_shuffle": r,
                    "loss": float(np.mean(running))}
-            running = []
+            if running_bone:
+                rec["bone_loss"] = float(np.mean(running_bone))
+            running, running_bone = [], []
             if step % cfg.val_every == 0:
                 rec["val_loss"] = validation_loss(model, val, cfg, device)
+                rec["val_loss_swapped"] = validation_loss(model, val, cfg, device, swap=True)
             history.append(rec)
             log(json.dumps(rec))
         if time.time() - last_ckpt > cfg.ckpt_every_s:
             checkpoint()
             last_ckpt = time.time()
     final_val = validation_loss(model, val, cfg, device)
+    final_swapped = validation_loss(model, val, cfg, device, swap=True)
     history.append({"step": step, "elapsed_s": round(elapsed, 1), "lr": lr_at(step, 1.0, cfg), "p_shuffle": 0.0,
                     "loss": float(np.mean(running)) if running else history[-1]["loss"] if history else None,
-                    "val_loss": final_val})
+                    "val_loss": final_val, "val_loss_swapped": final_swapped})
     checkpoint()
     summary = {"steps": step, "train_seconds": round(elapsed, 1), "final_val_loss": final_val,
+               "final_val_loss_swapped": final_swapped,
                "train_shapes": len(items), "val_shapes": len(val), "parameters": model.num_parameters(),
                "train_config": cfg.__dict__, "model_config": model_cfg.to_dict()}
     save_model(model, out_dir / "model.pt", summary)
@@ -338,13 +411,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     ap.add_argument("--no-shuffle", action="store_true", help="always the hierarchical order (ablation)")
+    ap.add_argument("--token-noise", type=float, default=TrainConfig.token_noise,
+                    help="share of input x/y/z tokens replaced by random bins during teacher forcing")
+    ap.add_argument("--bone-weight", type=float, default=TrainConfig.bone_weight,
+                    help="weight of the bone head's loss (models with a bone head)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.device == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--device cuda: no CUDA device is available")
     model_cfg = SkeletonModelConfig.opt350m() if args.size == "opt350m" else SkeletonModelConfig()
     cfg = TrainConfig(minutes=args.minutes, steps=args.steps, batch_size=args.batch_size, seed=args.seed,
-                      shuffle=not args.no_shuffle)
+                      shuffle=not args.no_shuffle, token_noise=args.token_noise, bone_weight=args.bone_weight)
     if args.lr is not None:
         cfg.lr = args.lr
     elif args.size == "opt350m":

@@ -8,8 +8,9 @@ import trimesh
 from services.skeleton.generate import allowed_tokens, decode, generate_rig, shape_input, tokens_to_skeleton
 from services.skeleton.model import SkeletonModel, SkeletonModelConfig
 from services.skeleton.ordering import build_sequence, canonicalize
-from services.skeleton.shape_encoder import ShapeEncoder, ShapeEncoderConfig, to_encoder_frame
-from services.skeleton.tokenizer import BOS, EOS, decode_joints
+from services.skeleton.shape_encoder import (ShapeEncoder, ShapeEncoderConfig, farthest_point_indices,
+                                            to_encoder_frame)
+from services.skeleton.tokenizer import BOS, EOS, OFFSET, decode_joints
 
 torch.set_num_threads(1)
 
@@ -40,6 +41,35 @@ def test_shape_encoder_shapes_and_official_config():
     assert enc.fourier.out_dim == 51
     x = to_encoder_frame(torch.tensor([[0.0, 0, 0], [2, 1, 0]]))
     assert float(x.abs().max()) == pytest.approx(0.9995)
+
+
+def test_farthest_point_sample_covers_the_cloud():
+    rng = np.random.default_rng(3)
+    pts = torch.as_tensor(rng.uniform(-1, 1, (2, 500, 3)), dtype=torch.float32)
+    idx = farthest_point_indices(pts, 32)
+    assert idx.shape == (2, 32) and all(len(set(row.tolist())) == 32 for row in idx)
+    far = (pts - pts.mean(1, keepdim=True)).norm(dim=-1).argmax(1)
+    assert torch.equal(idx[:, 0], far)
+    # coverage: every point lies closer to the sample than a random sample of the same size gets
+    cover = torch.cdist(pts, torch.gather(pts, 1, idx[..., None].expand(-1, -1, 3))).amin(-1).amax(-1)
+    rand = torch.cdist(pts, pts[:, :32]).amin(-1).amax(-1)
+    assert (cover < rand).all()
+
+
+def test_point_queries_anchor_latents_to_the_input():
+    """With point queries the latents differ between shapes from the first step; the CLS query stays learned."""
+    cfg = ShapeEncoderConfig(width=32, heads=2, num_latents=16, self_layers=1, decoder_layers=1, point_queries=True)
+    torch.manual_seed(0)
+    enc = ShapeEncoder(cfg).eval()
+    assert enc.query.shape == (1, 32) and enc.num_tokens == 17
+    a, b = (torch.as_tensor(cloud(300, seed=s)) for s in (1, 2))
+    with torch.no_grad():
+        out = enc(torch.stack([a[:, :3], b[:, :3] * 0.5]), torch.stack([a[:, 3:], b[:, 3:]]))
+    assert out.shape == (2, 17, 32)
+    lat = out[:, 1:]
+    assert (lat[0] - lat[1]).norm() > 0.1 * lat.norm()
+    # a checkpoint config without the key keeps the official (learned-query) layout
+    assert ShapeEncoderConfig(**{k: v for k, v in cfg.to_dict().items() if k != "point_queries"}).point_queries is False
 
 
 def test_opt350m_shape():
@@ -89,6 +119,25 @@ def test_grammar_never_yields_an_invalid_tree_under_random_logits():
         assert np.any(joints[1] != joints[0])
         pj, pp = tokens_to_skeleton(out)
         assert len(pj) >= 2 and pp[0] == -1 and all(0 <= pp[j] < j for j in range(1, len(pp)))
+
+
+def test_grammar_forbids_duplicate_joints_even_when_the_logits_want_them():
+    """A model that puts every joint in the same bins (an undertrained one does) still gets distinct joints."""
+    rng = np.random.default_rng(1)
+    cap = 20
+    out: list[int] = []
+    while True:
+        mask = allowed_tokens(out, cap)
+        logits = rng.normal(size=mask.shape)
+        logits[OFFSET + 64] += 50  # every coordinate wants bin 64
+        if len(out) < 4 * cap:
+            logits[EOS] -= 100
+        out.append(int(np.argmax(np.where(mask, logits, -np.inf))))
+        if out[-1] == EOS:
+            break
+    joints, _ = decode_joints(out)
+    assert len(joints) == cap
+    assert len({tuple(j) for j in np.round(joints, 6)}) == cap
 
 
 def test_random_model_generation_is_valid_with_all_strategies():
