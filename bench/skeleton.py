@@ -1,6 +1,6 @@
 """Benchmark of the skeleton generator (services.skeleton): time per shape, tokens/s with and without KV cache, RSS.
 
-    .venv/bin/python bench/skeleton.py [--model models/skeleton-v1/model.pt] [--repeats 5] [--threads 1] [--json OUT]
+    .venv/bin/python bench/skeleton.py [--model models/skeleton-v2/model.pt] [--repeats 5] [--threads 1] [--json OUT]
 
 For each demo mesh (../shared/data/demo/*/objs/mesh.obj and the Articulation-XL sample): the median over
 ``--repeats`` runs of the full ``predict_skeleton`` (8,192-point sampling + encoder + greedy grammar-masked decoding

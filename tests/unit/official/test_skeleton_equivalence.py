@@ -227,14 +227,19 @@ def test_untied_lm_head_and_wrong_layout_are_errors(tmp_path):
 
 
 def test_our_own_checkpoint_keeps_the_defaults():
-    """The official options default to our models' behaviour: skeleton-v1 (saved before they existed) loads strictly
-    with none of them on."""
+    """The official options default to our models' behaviour: the shipped checkpoint loads strictly with none of
+    them on, and a config saved before the newer options existed loads with them off."""
     from services.skeleton.model import SkeletonModel, SkeletonModelConfig
-    path = Path(__file__).resolve().parents[3] / "models" / "skeleton-v1" / "model.pt"
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    from services.skeleton.predict import default_checkpoint
+    ckpt = torch.load(default_checkpoint(), map_location="cpu", weights_only=False)
     cfg = SkeletonModelConfig.from_dict(ckpt["config"])
     assert (cfg.cond_head_proj, cfg.tie_head, cfg.pos_offset, cfg.indicator_rows) == (False, False, 0, 0)
     m = SkeletonModel(cfg)
     m.load_state_dict(ckpt["state_dict"], strict=True)
     assert m.cond_head_proj is None and m.head.weight is not m.tok_emb.weight
     assert m.indicator.shape[0] == cfg.max_joints + 1 and m.pos_emb.weight.shape[0] == cfg.max_len
+    old = dict(ckpt["config"], encoder={k: v for k, v in ckpt["config"]["encoder"].items() if k != "point_queries"})
+    for key in ("cond_norm", "bone_head"):
+        old.pop(key, None)
+    legacy = SkeletonModelConfig.from_dict(old)
+    assert (legacy.cond_norm, legacy.bone_head, legacy.encoder.point_queries) == (False, False, False)
