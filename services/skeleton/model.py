@@ -36,7 +36,8 @@ KVCache = list[tuple[torch.Tensor, torch.Tensor]]
 @dataclass
 class SkeletonModelConfig:
     # CPU default: 64 latents (65 shape tokens) keep the decoder context short on 2 cores; official 256 (257).
-    # Point-anchored latents: with learned queries a small decoder trained briefly ignored the shape (skeleton-v1).
+    # Point-anchored latents: with learned queries the encoder collapsed and the decoder ignored the shape (the retired
+    # skeleton-v1; models/skeleton-v2/MODEL_CARD.md).
     encoder: ShapeEncoderConfig = field(default_factory=lambda: ShapeEncoderConfig(num_latents=64,
                                                                                    point_queries=True))
     d_model: int = 192
@@ -50,7 +51,7 @@ class SkeletonModelConfig:
     vocab_size: int = VOCAB_SIZE
     tokens_per_group: int = TOKENS_PER_JOINT
     # LayerNorm on the shape tokens before cond_proj (fixes the prefix scale whatever the encoder's output scale);
-    # skeleton-v1 was trained without it, and checkpoints without the key load with False
+    # checkpoints saved before the option load with False
     cond_norm: bool = True
     # training-only head on the latent shape tokens: each point-anchored latent regresses the offset from its anchor
     # to the nearest GT bone (train.py). It stands in for the pretrained encoder the paper has and we do not: without
