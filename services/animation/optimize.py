@@ -52,8 +52,8 @@ class Weights:
     """Weights of the loss terms; image terms are in reference pixels, rotations in radians^2."""
 
     track: float = 1.0
-    outside: float = 1.0
-    coverage: float = 1.0
+    outside: float = 3.0     # the two silhouette terms: 3 beat 1 on 8 of the 9 benchmark clips (front views most)
+    coverage: float = 3.0
     flow: float = 0.0        # off: on the benchmark clips DIS flow made the joints worse at 0.5 and at 0.1
     smooth: float = 0.2      # lambda_s, on rotation smoothness + 10 x acceleration
     coherence: float = 10.0  # lambda_c
