@@ -186,9 +186,10 @@ class SkeletonModel(nn.Module):
             self.head.weight = self.tok_emb.weight
 
     # -- embeddings -------------------------------------------------------------------------------------------
-    def encode(self, points: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
-        """(B, N, 3) encoder-frame points, (B, N, 3) normals -> (B, P, encoder width) shape tokens."""
-        return self.encoder(points, normals)
+    def encode(self, points: torch.Tensor, normals: torch.Tensor, anchors: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, N, 3) encoder-frame points, (B, N, 3) normals, optional (B, num_latents) anchor indices (see
+        ``ShapeEncoder.encode_latents``) -> (B, P, encoder width) shape tokens."""
+        return self.encoder(points, normals, anchors)
 
     def cond_tokens(self, shape: torch.Tensor) -> torch.Tensor:
         """shape (B, P, De) -> (B, P, D) projected condition tokens (CLS through ``cond_head_proj`` when set)."""
@@ -227,12 +228,14 @@ class SkeletonModel(nn.Module):
             new.append(kv)
         return self.head(self.ln_f(x)), new
 
-    def forward(self, points, normals, tokens, indicators, prefix_indicator, targets=None, bone_targets=None):
+    def forward(self, points, normals, tokens, indicators, prefix_indicator, targets=None, bone_targets=None,
+                anchors=None):
         """Teacher forcing. points/normals (B, N, 3); tokens (B, T) starting with BOS, PAD-padded; indicators (B, T);
         prefix_indicator (B,). Returns logits (B, T, V) (position t predicts token t + 1) and, when ``targets``
         (B, T) is given (PAD = ignored), the mean cross-entropy; with ``bone_targets`` (B, num_latents, 3) (the
-        anchor-to-bone offsets) also the bone head's smooth-L1 loss: (logits, ce, bone)."""
-        shape = self.encode(points, normals)
+        offsets from the points ``anchors`` (B, num_latents) to the bones) also the bone head's smooth-L1 loss:
+        (logits, ce, bone)."""
+        shape = self.encode(points, normals, anchors)
         x = torch.cat([self.embed_prefix(shape, prefix_indicator), self.embed_tokens(tokens, indicators)], dim=1)
         logits, _ = self.run(x)
         logits = logits[:, shape.shape[1]:]

@@ -212,19 +212,22 @@ class ShapeEncoder(nn.Module):
             feats = torch.cat([feats, normals], dim=-1)
         return self.input_proj(feats)
 
-    def encode_latents(self, points: torch.Tensor, normals: torch.Tensor | None = None) -> torch.Tensor:
+    def encode_latents(self, points: torch.Tensor, normals: torch.Tensor | None = None,
+                       anchors: torch.Tensor | None = None) -> torch.Tensor:
         """(B, N, 3), (B, N, 3) -> (B, 1 + num_latents, width): cross block, self blocks, ``ln_post`` (Michelangelo's
-        ``encode_latents``: row 0 = CLS, rows 1.. = latents before the KL bottleneck)."""
+        ``encode_latents``: row 0 = CLS, rows 1.. = latents before the KL bottleneck). ``anchors`` (B, num_latents)
+        int64: the points the latent queries start from (``point_queries``); by default
+        :func:`farthest_point_indices` of ``points``."""
         if points.dim() == 2:
             points = points[None]
             normals = None if normals is None else normals[None]
         data = self.embed(points, normals)
         x = self.query[None].expand(points.shape[0], -1, -1)
         if self.cfg.point_queries:
-            with torch.no_grad():
-                idx = farthest_point_indices(points, self.cfg.num_latents)
-            anchors = torch.gather(data, 1, idx[..., None].expand(-1, -1, data.shape[-1]))
-            x = torch.cat([x, anchors], dim=1)
+            if anchors is None:
+                with torch.no_grad():
+                    anchors = farthest_point_indices(points, self.cfg.num_latents)
+            x = torch.cat([x, torch.gather(data, 1, anchors[..., None].expand(-1, -1, data.shape[-1]))], dim=1)
         x = self.cross(x, data)
         for blk in self.self_blocks:
             x = blk(x)
@@ -243,8 +246,9 @@ class ShapeEncoder(nn.Module):
             lat = blk(lat)
         return lat
 
-    def forward(self, points: torch.Tensor, normals: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, points: torch.Tensor, normals: torch.Tensor | None = None,
+                anchors: torch.Tensor | None = None) -> torch.Tensor:
         """points (B, N, 3) (max |coord| ~ 1), normals (B, N, 3) -> (B, 1 + num_latents, width) float tokens:
         CLS from :meth:`encode_latents`, then ``decode_latents(kl_mode(latents))``."""
-        x = self.encode_latents(points, normals)
+        x = self.encode_latents(points, normals, anchors)
         return torch.cat([x[:, :1], self.decode_latents(self.kl_mode(x[:, 1:]))], dim=1)

@@ -207,8 +207,9 @@ def bone_offsets(anchors: torch.Tensor, joints: torch.Tensor, parents: np.ndarra
 
 
 def collate(examples: list[Example], device, anchors: int = 0) -> dict:
-    """Examples -> a padded batch; ``anchors`` > 0 adds ``bone_targets`` (B, anchors, 3): the offsets (x 2, about
-    encoder-frame units) from the encoder's farthest-point anchors to the GT bones."""
+    """Examples -> a padded batch; ``anchors`` > 0 adds the encoder's latent anchors (B, anchors) (a farthest-point
+    sample) and ``bone_targets`` (B, anchors, 3): the offsets (x 2, about encoder-frame units) from them to the GT
+    bones."""
     pts = torch.as_tensor(np.stack([e.points for e in examples]), device=device)
     L = max(len(e.tokens) for e in examples)
     tok = np.full((len(examples), L), PAD, np.int64)
@@ -224,7 +225,8 @@ def collate(examples: list[Example], device, anchors: int = 0) -> dict:
              "indicators": ind[:, :-1], "targets": tok[:, 1:],
              "prefix": torch.as_tensor([e.first for e in examples], device=device)}
     if anchors > 0:
-        idx = farthest_point_indices(enc, anchors)  # the encoder's own anchors (same function, same input)
+        idx = farthest_point_indices(enc, anchors)
+        batch["anchors"] = idx
         batch["bone_targets"] = 2.0 * torch.stack([
             bone_offsets(pts[i, idx[i], :3], torch.as_tensor(e.joints, device=device), e.parents)
             for i, e in enumerate(examples)])
@@ -352,7 +354,7 @@ def train(data: str, out: str, cfg: TrainConfig, model_cfg: SkeletonModelConfig 
         batch = collate([make_example(items[i], rng, cfg, r) for i in rng.integers(0, len(items), cfg.batch_size)],
                         device, anchors)
         out = model(batch["points"], batch["normals"], batch["tokens"], batch["indicators"], batch["prefix"],
-                    batch["targets"], batch.get("bone_targets"))
+                    batch["targets"], batch.get("bone_targets"), batch.get("anchors"))
         loss = out[1]
         total = loss + cfg.bone_weight * out[2] if anchors else loss
         opt.zero_grad(set_to_none=True)

@@ -68,6 +68,12 @@ def test_point_queries_anchor_latents_to_the_input():
     assert out.shape == (2, 17, 32)
     lat = out[:, 1:]
     assert (lat[0] - lat[1]).norm() > 0.1 * lat.norm()
+    # anchors given by the caller (training passes the ones its bone targets use) are the ones used
+    pts, nrm = a[None, :, :3], a[None, :, 3:]
+    with torch.no_grad():
+        default = enc(pts, nrm)
+        assert torch.equal(enc(pts, nrm, farthest_point_indices(pts, 16)), default)
+        assert not torch.allclose(enc(pts, nrm, torch.arange(16)[None]), default)
     # a checkpoint config without the key keeps the official (learned-query) layout
     assert ShapeEncoderConfig(**{k: v for k, v in cfg.to_dict().items() if k != "point_queries"}).point_queries is False
 
