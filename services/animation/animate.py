@@ -39,7 +39,7 @@ class AnimateConfig:
     work_side: int = 512
     track_source_rate: bool = True
     threads: int = 1
-    samples: int = 2400
+    samples: int = 4800
     influences: int = 4
     observe: ObserveConfig = field(default_factory=ObserveConfig)
     optimize: Config = field(default_factory=Config)

@@ -157,6 +157,18 @@ def static_masks(frames: np.ndarray, seed: np.ndarray, backward_flow: np.ndarray
     return out
 
 
+def _fill_holes(mask: np.ndarray, fraction: float = 0.05) -> np.ndarray:
+    """Fill the background components that do not touch the image border and are smaller than ``fraction`` of
+    the mask's area: under the white rule, white or highlighted parts of the object (an eye, a belly) read as
+    background, and their holes would put false edges inside the silhouette."""
+    n, labels, stats, _ = cv2.connectedComponentsWithStats((~mask).astype(np.uint8), connectivity=4)
+    border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    small = stats[:, cv2.CC_STAT_AREA] < fraction * mask.sum()
+    small[border] = False
+    small[0] = False  # label 0 is the mask itself
+    return mask | small[labels]
+
+
 def _clean(mask: np.ndarray) -> np.ndarray:
     """Morphological opening then closing (3 x 3), then :func:`_drop_specks`."""
     k = np.ones((3, 3), np.uint8)
@@ -173,7 +185,7 @@ def foreground_masks(frames: np.ndarray, seed: np.ndarray, *, method: str = "aut
     if method == "static":
         return static_masks(frames, seed, backward_flow, on_frame=on_frame), method
     if method == "white":
-        return np.stack([_drop_specks(m) for m in white_background(frames)]), method
+        return np.stack([_fill_holes(_drop_specks(m)) for m in white_background(frames)]), method
     if method == "grabcut":
         return grabcut_masks(frames, seed, backward_flow, on_frame=on_frame), method
     raise ValueError(f"unknown mask method {method!r}")

@@ -60,6 +60,24 @@ def test_masks_on_white_and_cluttered_backgrounds():
         assert iou.min() > 0.93
 
 
+def test_white_parts_of_the_object_stay_foreground_but_real_gaps_stay_background():
+    """Under the white rule a white eye reads as background; an enclosed hole that small is filled, while a gap
+    the background shows through (a ring's large hole) and the outside stay background."""
+    frame = np.full((1, 128, 128, 3), 255, np.uint8)
+    yy, xx = np.mgrid[:128, :128]
+    body = (xx - 40) ** 2 + (yy - 64) ** 2 < 24 ** 2
+    eye = (xx - 40) ** 2 + (yy - 64) ** 2 < 4 ** 2
+    ring_hole = (xx - 100) ** 2 + (yy - 64) ** 2 < 10 ** 2
+    ring = ((xx - 100) ** 2 + (yy - 64) ** 2 < 16 ** 2) & ~ring_hole
+    frame[0][body | ring] = (200, 120, 40)
+    frame[0][eye] = 255  # white material
+    got, method = masks.foreground_masks(frame, body | ring)
+    assert method == "white"
+    assert got[0][eye].all() and got[0][body].all()
+    assert not got[0][ring_hole].any() and got[0][ring].all()
+    assert not got[0][~(body | ring | ring_hole)].any()
+
+
 def test_lk_tracks_follow_the_disc_and_stop_at_its_edge():
     frames, truth = _disc_clip()
     start = np.array([[40.0, 64.0], [30.0, 64.0], [58.0, 64.0]], np.float32)  # centre, inside, 4 px from the edge
