@@ -4,6 +4,7 @@ Synthetic protocol (services/animation/protocol.py): an asset's first clip, ease
 ping-ponged to 5 s, is rendered with pyrender at 512 px and 30 fps (white or noise background), encoded as H.264,
 and recovered at 10 fps from the rest mesh + rig + video with a preset camera. Figures: joint position error in %
 of the bbox diagonal, silhouette IoU against the truth, jitter (joint acceleration / truth's), wall time.
+The depth figure is the part of the joint error along the viewing axis, which one view pins least.
 Demos: fish and crocodile (real generated videos) with camera=auto: IoU against the video masks, time.
 
     .venv/bin/python bench/animation.py                 # everything (several minutes on 2 cores)
@@ -47,7 +48,7 @@ DEMOS = ("fish", "crocodile")
 
 def _row(r: dict) -> str:
     return (f"{r['case'][:38]:38s} {r['camera']:11s} {r['background']:5s} V={r['vertices']:5d} J={r['joints']:2d} "
-            f"T={r['frames']:2d}  joint_err={r['joint_error_pct']:5.2f}%  IoU={r['iou']:.3f} (min {r['iou_min']:.3f})"
+            f"T={r['frames']:2d}  joint_err={r['joint_error_pct']:5.2f}% (depth {r['depth_error_pct']:5.2f}%)  IoU={r['iou']:.3f} (min {r['iou_min']:.3f})"
             f"  jitter={r['jitter_ratio']:.2f}  {r['seconds']:5.1f}s  [{r['mask_method']}]")
 
 
@@ -71,8 +72,10 @@ def main() -> None:
             results.append(run_case(case_from_glb(QUATERNIUS / asset, camera=camera, background=background)))
             print(_row(results[-1]), flush=True)
     if results:
-        mean = {k: np.mean([r[k] for r in results]) for k in ("joint_error_pct", "iou", "jitter_ratio", "seconds")}
-        print(f"SUMMARY synthetic ({len(results)} clips): joint_err={mean['joint_error_pct']:.2f}%  "
+        mean = {k: np.mean([r[k] for r in results])
+                for k in ("joint_error_pct", "depth_error_pct", "iou", "jitter_ratio", "seconds")}
+        print(f"SUMMARY synthetic ({len(results)} clips): joint_err={mean['joint_error_pct']:.2f}% "
+              f"(depth {mean['depth_error_pct']:.2f}%)  "
               f"IoU={mean['iou']:.3f}  jitter={mean['jitter_ratio']:.2f}  seconds/clip={mean['seconds']:.1f}")
     timing = None
     if not args.skip_timing and keep(TIMING[0]):

@@ -180,6 +180,8 @@ def foreground_masks(frames: np.ndarray, seed: np.ndarray, *, method: str = "aut
                      backward_flow: np.ndarray | None = None,
                      on_frame: Callable[[int], None] | None = None) -> tuple[np.ndarray, str]:
     """(T, H, W) bool masks and the method used (``white``, ``static`` or ``grabcut``); see the module docstring."""
+    cv2.setRNGSeed(0)  # GrabCut's k-means starts from OpenCV's global RNG: without this a clip's masks depend on
+    # what the process ran before
     if method == "auto":
         method = choose_method(frames)
     if method == "static":

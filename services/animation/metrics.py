@@ -9,6 +9,13 @@ def joint_error_pct(pred: np.ndarray, gt: np.ndarray, diagonal: float) -> float:
     return float(np.linalg.norm(pred - gt, axis=-1).mean() / diagonal * 100.0)
 
 
+def depth_error_pct(pred: np.ndarray, gt: np.ndarray, diagonal: float, rotation: np.ndarray) -> float:
+    """The depth part of :func:`joint_error_pct`: mean |error along the viewing axis| in percent of ``diagonal``;
+    rotation (3, 3) world-to-camera, its last row the viewing axis. One view cannot pin depth: this is the part
+    of the error a monocular fit is least sure of."""
+    return float(np.abs((pred - gt) @ rotation[2]).mean() / diagonal * 100.0)
+
+
 def iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a, b (T, H, W) bool -> (T,) intersection over union (1 where both are empty)."""
     inter = (a & b).sum(axis=(1, 2))

@@ -24,7 +24,7 @@ from services.animation import raster, synthetic
 from services.animation.animate import AnimateConfig, animate
 from services.animation.camera import from_preset
 from services.animation.deform import joint_transforms, pose_mesh
-from services.animation.metrics import iou, jitter_ratio, joint_error_pct
+from services.animation.metrics import depth_error_pct, iou, jitter_ratio, joint_error_pct
 from services.animation.video import write_video
 from services.assets.cameras import camera_frame
 from services.assets.gltf_reader import read_skinned, skinning_to_motion
@@ -139,7 +139,9 @@ def run_case(case: Case, *, size: int = 512, config: AnimateConfig = AnimateConf
     return {
         "case": case.name, "camera": case.camera, "background": case.background, "frames": T,
         "vertices": len(case.mesh.vertices), "joints": case.rig.num_joints,
-        "joint_error_pct": joint_error_pct(rec, gt, diagonal), "iou": float(per_frame.mean()),
+        "joint_error_pct": joint_error_pct(rec, gt, diagonal),
+        "depth_error_pct": depth_error_pct(rec, gt, diagonal, from_preset(case.camera, size, size).rotation),
+        "iou": float(per_frame.mean()),
         "iou_min": float(per_frame.min()), "jitter_ratio": jitter_ratio(rec, gt, 1e-3 * diagonal), "seconds": seconds,
         "iou_video_masks": report["iou_mean"], "track_error_px": report["track_error_mean_px"],
         "mask_method": report["evidence"]["mask_method"], "timings": report["timings"],

@@ -85,3 +85,15 @@ def test_splatted_zbuffer_hides_the_far_side():
     seen = point_visible(uv[None], z[None], uv[None], z[None], cell=3.0, tol=0.2)[0].numpy()
     clear = np.abs(V[:, 2] - 1 / 3) > 0.2
     assert (seen == (V[:, 2] > 1 / 3))[clear].all()
+
+
+def test_depth_error_is_the_part_of_the_joint_error_along_the_viewing_axis():
+    from services.animation.metrics import depth_error_pct, joint_error_pct
+
+    cam = from_preset("front_left", 64, 64)
+    gt = np.zeros((2, 3, 3))
+    toward = gt + cam.rotation[2] * 0.3   # every joint 0.3 along the viewing axis
+    sideways = gt + cam.rotation[0] * 0.3  # and 0.3 across the image
+    assert depth_error_pct(toward, gt, 3.0, cam.rotation) == pytest.approx(10.0)
+    assert depth_error_pct(sideways, gt, 3.0, cam.rotation) == pytest.approx(0.0, abs=1e-9)
+    assert joint_error_pct(sideways, gt, 3.0) == pytest.approx(10.0)
