@@ -48,7 +48,8 @@ DEMOS = ("fish", "crocodile")
 
 def _row(r: dict) -> str:
     return (f"{r['case'][:38]:38s} {r['camera']:11s} {r['background']:5s} V={r['vertices']:5d} J={r['joints']:2d} "
-            f"T={r['frames']:2d}  joint_err={r['joint_error_pct']:5.2f}% (depth {r['depth_error_pct']:5.2f}%)  IoU={r['iou']:.3f} (min {r['iou_min']:.3f})"
+            f"T={r['frames']:2d}  joint_err={r['joint_error_pct']:5.2f}% (depth {r['depth_error_pct']:5.2f}%)  "
+            f"IoU={r['iou']:.3f} (min {r['iou_min']:.3f})"
             f"  jitter={r['jitter_ratio']:.2f}  {r['seconds']:5.1f}s  [{r['mask_method']}]")
 
 

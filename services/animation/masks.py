@@ -46,6 +46,7 @@ def grabcut_masks(frames: np.ndarray, seed: np.ndarray, backward_flow: np.ndarra
     The unknown band of the trimap is ``seed_band`` (frame 0) or ``band`` (later frames) times the image diagonal
     on each side of the prior's boundary. Returns (T, H, W) bool.
     """
+    cv2.setRNGSeed(0)  # GrabCut's k-means starts from OpenCV's global RNG: unseeded, masks depend on what ran before
     T, H, W = frames.shape[:3]
     diag = float(np.hypot(H, W))
     out = np.zeros((T, H, W), dtype=bool)
@@ -117,6 +118,7 @@ def static_masks(frames: np.ndarray, seed: np.ndarray, backward_flow: np.ndarray
     a fifth of the frames showed uncovered. ``on_frame(t)`` is called after each frame of the first pass.
     Returns (T, H, W) bool.
     """
+    cv2.setRNGSeed(0)  # as in grabcut_masks
     T, H, W = frames.shape[:3]
     r = max(1, int(round(margin * np.hypot(H, W))))
     disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
@@ -180,8 +182,6 @@ def foreground_masks(frames: np.ndarray, seed: np.ndarray, *, method: str = "aut
                      backward_flow: np.ndarray | None = None,
                      on_frame: Callable[[int], None] | None = None) -> tuple[np.ndarray, str]:
     """(T, H, W) bool masks and the method used (``white``, ``static`` or ``grabcut``); see the module docstring."""
-    cv2.setRNGSeed(0)  # GrabCut's k-means starts from OpenCV's global RNG: without this a clip's masks depend on
-    # what the process ran before
     if method == "auto":
         method = choose_method(frames)
     if method == "static":

@@ -10,6 +10,7 @@ from scipy.spatial.transform import Rotation
 from services.animation import synthetic
 from services.animation.camera import from_preset, look_at
 from services.animation.deform import SurfacePoints, joint_transforms, max_influences, pose_mesh, sample_faces, skin
+from services.animation.metrics import depth_error_pct, joint_error_pct
 from services.animation.render import preset_of
 from services.animation.visibility import joint_anchors, point_visible, visible_vertices
 from services.assets.cameras import PRESETS
@@ -88,8 +89,6 @@ def test_splatted_zbuffer_hides_the_far_side():
 
 
 def test_depth_error_is_the_part_of_the_joint_error_along_the_viewing_axis():
-    from services.animation.metrics import depth_error_pct, joint_error_pct
-
     cam = from_preset("front_left", 64, 64)
     gt = np.zeros((2, 3, 3))
     toward = gt + cam.rotation[2] * 0.3   # every joint 0.3 along the viewing axis
