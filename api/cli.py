@@ -117,8 +117,13 @@ def _animate(args) -> int:
         def progress(p):
             bar.update(max(0, int(p) - bar.n))
 
+        depth = None
+        if args.depth_model:
+            from services.animation.depth import DepthModel, DepthModelConfig
+
+            depth = DepthModel(args.depth_model, DepthModelConfig(output=args.depth_output))
         motion, report, preview = animate(asset.mesh, asset.rig, args.video, camera=args.camera, fps=args.fps,
-                                          max_seconds=args.max_seconds, progress=progress)
+                                          max_seconds=args.max_seconds, progress=progress, depth=depth)
     write_glb(asset.mesh, asset.rig, args.output, motion=motion)
     out = Path(args.output)
     out.with_suffix(".preview.mp4").write_bytes(preview)
@@ -226,6 +231,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--camera", default="auto")
     s.add_argument("--fps", type=float, default=10)
     s.add_argument("--max-seconds", type=float, default=5)
+    s.add_argument("--depth-model", help="a monocular depth model as ONNX (e.g. Depth Anything): adds a depth term")
+    s.add_argument("--depth-output", default="disparity", choices=["disparity", "depth"],
+                   help="what the depth model returns (default disparity: larger is nearer)")
     s.set_defaults(fn=_animate)
     s = sub.add_parser("inspect", help="print a mesh/rig file's contents and problems")
     s.add_argument("file")

@@ -30,6 +30,12 @@ class AnimateOptions(Strict):
     camera: str = Field("auto", description="a preset camera name or auto", max_length=32)
     fps: float = Field(10, gt=0, le=60)
     max_seconds: float = Field(5, gt=0, le=30)
+    depth_model: str | None = Field(
+        None, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$", max_length=64,
+        description="name of a monocular depth model (ONNX, e.g. Depth Anything) installed as "
+                    "{models dir}/depth/NAME.onnx: its disparity adds a depth term to the fit")
+    depth_output: Literal["disparity", "depth"] = Field(
+        "disparity", description="what the depth model returns: disparity (larger is nearer) or depth")
 
 
 class RenderOptions(Strict):

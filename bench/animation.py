@@ -5,6 +5,8 @@ ping-ponged to 5 s, is rendered with pyrender at 512 px and 30 fps (white or noi
 and recovered at 10 fps from the rest mesh + rig + video with a preset camera. Figures: joint position error in %
 of the bbox diagonal, silhouette IoU against the truth, jitter (joint acceleration / truth's), wall time.
 The depth figure is the part of the joint error along the viewing axis, which one view pins least.
+``--oracle-depth`` also fits every clip given its true disparity as the depth model's output: an upper bound for
+what a user's monocular depth model (``--depth-model``) can add.
 Demos: fish and crocodile (real generated videos) with camera=auto: IoU against the video masks, time.
 
     .venv/bin/python bench/animation.py                 # everything (several minutes on 2 cores)
@@ -59,25 +61,29 @@ def main() -> None:
     ap.add_argument("--skip-demos", action="store_true")
     ap.add_argument("--skip-timing", action="store_true")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
+    ap.add_argument("--oracle-depth", action="store_true", help="also fit each clip with its true disparity")
     ap.add_argument("--json", type=Path, help="write all figures here")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     keep = (lambda name: any(k in name for k in args.only)) if args.only else (lambda name: True)
 
-    results = []
-    if keep("tube"):
-        results.append(run_case(tube_case()))
+    cases = ([tube_case()] if keep("tube") else []) + [
+        case_from_glb(QUATERNIUS / asset, camera=camera, background=background)
+        for asset, camera, background in CASES if keep(asset)]
+    results, with_depth = [], []
+    for case in cases:
+        results.append(run_case(case))
         print(_row(results[-1]), flush=True)
-    for asset, camera, background in CASES:
-        if keep(asset):
-            results.append(run_case(case_from_glb(QUATERNIUS / asset, camera=camera, background=background)))
-            print(_row(results[-1]), flush=True)
-    if results:
-        mean = {k: np.mean([r[k] for r in results])
-                for k in ("joint_error_pct", "depth_error_pct", "iou", "jitter_ratio", "seconds")}
-        print(f"SUMMARY synthetic ({len(results)} clips): joint_err={mean['joint_error_pct']:.2f}% "
-              f"(depth {mean['depth_error_pct']:.2f}%)  "
-              f"IoU={mean['iou']:.3f}  jitter={mean['jitter_ratio']:.2f}  seconds/clip={mean['seconds']:.1f}")
+        if args.oracle_depth:
+            with_depth.append(run_case(case, oracle_depth=True))
+            print("  + true depth:", _row(with_depth[-1]), flush=True)
+    for label, rows in (("synthetic", results), ("synthetic + true depth", with_depth)):
+        if rows:
+            mean = {k: np.mean([r[k] for r in rows])
+                    for k in ("joint_error_pct", "depth_error_pct", "iou", "jitter_ratio", "seconds")}
+            print(f"SUMMARY {label} ({len(rows)} clips): joint_err={mean['joint_error_pct']:.2f}% "
+                  f"(depth {mean['depth_error_pct']:.2f}%)  "
+                  f"IoU={mean['iou']:.3f}  jitter={mean['jitter_ratio']:.2f}  seconds/clip={mean['seconds']:.1f}")
     timing = None
     if not args.skip_timing and keep(TIMING[0]):
         timing = run_case(case_from_glb(QUATERNIUS / TIMING[0], camera=TIMING[1], background=TIMING[2]))
@@ -99,7 +105,8 @@ def main() -> None:
                   f"IoU(video masks)={d['iou_video_masks']:.3f} (min {d['iou_min']:.3f})  "
                   f"track_err={d['track_error_px']:.2f}px@512  {d['seconds']:.1f}s  {d['timings']}", flush=True)
     if args.json:
-        args.json.write_text(json.dumps({"synthetic": results, "timing": timing, "demos": demos}, indent=1))
+        args.json.write_text(json.dumps({"synthetic": results, "synthetic_true_depth": with_depth, "timing": timing,
+                                               "demos": demos}, indent=1))
 
 
 if __name__ == "__main__":

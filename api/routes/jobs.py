@@ -101,6 +101,8 @@ def _check_options(be, spec: JobCreate) -> dict:
         for kind in ("skeleton", "skin"):
             if kind in opts:
                 methods.resolve(kind, opts[kind], be.settings)
+        if opts.get("depth_model"):
+            methods.depth_model_path(opts["depth_model"], be.settings)
     except methods.MethodUnavailable as exc:
         raise Problem("model_unavailable", str(exc)) from None
     cams = [opts["camera"]] if "camera" in opts and opts["camera"] != "auto" else []

@@ -47,7 +47,8 @@ class AnimateConfig:
 
 def animate(mesh, rig: Rig, video_path, *, camera: str = "auto", fps: float = 10.0, max_seconds: float = 5.0,
             progress: Callable[[float], None] | None = None, should_cancel: Callable[[], bool] | None = None,
-            config: AnimateConfig = AnimateConfig()) -> tuple[Motion, dict]:
+            config: AnimateConfig = AnimateConfig(),
+            depth: Callable[..., np.ndarray] | None = None) -> tuple[Motion, dict]:
     """Fit a motion of ``rig`` to the video.
 
     mesh: anything with ``vertices`` (V, 3) and ``faces`` (F, 3) (a trimesh.Trimesh); rig: a :class:`Rig` with
@@ -55,18 +56,20 @@ def animate(mesh, rig: Rig, video_path, *, camera: str = "auto", fps: float = 10
     front_left, front_right, back_left, back_right). The video (a file or a folder of frames) is resampled to
     ``fps`` for at most ``max_seconds``; its first frame must show the rest pose. ``progress`` receives 0..100;
     when ``should_cancel()`` returns True the call raises :class:`Cancelled` (checked at least once per
-    optimiser iteration and per video frame). Returns (motion at ``fps`` in the mesh's frame, report).
+    optimiser iteration and per video frame). ``depth``: a monocular depth model, ``depth(frames (T, H, W, 3) uint8,
+    on_frame=callback) -> (T, H', W')`` disparity up to a per-frame scale and shift (a
+    :class:`services.animation.depth.DepthModel`), whose output adds the depth term to the fit. Returns (motion at ``fps`` in the mesh's frame, report).
     """
     threads = torch.get_num_threads()
     torch.set_num_threads(config.threads)
     try:
-        return _animate(mesh, rig, video_path, camera, fps, max_seconds, progress, should_cancel, config)
+        return _animate(mesh, rig, video_path, camera, fps, max_seconds, progress, should_cancel, config, depth)
     finally:
         torch.set_num_threads(threads)
 
 
 def _animate(mesh, rig: Rig, video_path, camera: str, fps: float, max_seconds: float, progress, should_cancel,
-             config: AnimateConfig) -> tuple[Motion, dict]:
+             config: AnimateConfig, depth) -> tuple[Motion, dict]:
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
 
@@ -125,6 +128,9 @@ def _animate(mesh, rig: Rig, video_path, camera: str, fps: float, max_seconds: f
                                           source_index=clip.source_index,
                                           with_flow=config.optimize.weights.flow > 0)
     t0 = lap("evidence", t0)
+    if depth is not None:
+        obs.depth = np.asarray(depth(frames, on_frame=lambda t: tick(15.0)), dtype=np.float32)
+        t0 = lap("depth", t0)
 
     rng = np.random.default_rng(config.optimize.seed)
     face, bary = sample_faces(V, faces, config.samples, rng)

@@ -15,7 +15,7 @@ __all__ = ["Cancelled", "animate"]
 
 def animate(mesh, rig: Rig, video_path, *, camera: str = "auto", fps: float = 10.0, max_seconds: float = 5.0,
             progress: Callable[[float], None] | None = None, should_cancel: Callable[[], bool] | None = None,
-            workdir=None, config: AnimateConfig = AnimateConfig()) -> tuple[Motion, dict, bytes]:
+            workdir=None, config: AnimateConfig = AnimateConfig(), depth=None) -> tuple[Motion, dict, bytes]:
     """:func:`services.animation.animate.animate`, then the preview (input | our render) rendered into a
     temporary folder under ``workdir``. Returns (motion, report, preview MP4 bytes); ``progress`` gets 0..100
     (the fit 0..90, the preview 90..100); raises :class:`Cancelled` as the fit does, also while rendering."""
@@ -27,7 +27,7 @@ def animate(mesh, rig: Rig, video_path, *, camera: str = "auto", fps: float = 10
             progress(value)
 
     motion, report = fit(mesh, rig, video_path, camera=camera, fps=fps, max_seconds=max_seconds,
-                         progress=lambda p: tick(0.9 * p), should_cancel=should_cancel, config=config)
+                         progress=lambda p: tick(0.9 * p), should_cancel=should_cancel, config=config, depth=depth)
     with tempfile.TemporaryDirectory(dir=workdir) as tmp:
         path = Path(tmp) / "preview.mp4"
         info = write_preview(path, mesh, rig, motion, video_path, report["camera"], max_seconds=max_seconds,

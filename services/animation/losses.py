@@ -85,3 +85,24 @@ def coherence(q: torch.Tensor, parents: list[int]) -> torch.Tensor:
 def translation_smoothness(x: torch.Tensor) -> torch.Tensor:
     """x (T, 3) -> () mean |x_{t+1} - x_t|^2."""
     return (x[1:] - x[:-1]).pow(2).sum(-1).mean()
+
+
+def depth_term(pred: torch.Tensor, measured: torch.Tensor, valid: torch.Tensor, weight: torch.Tensor | None = None,
+               eps: float = 1e-6) -> torch.Tensor:
+    """Agreement of the fitted disparity of tracked points with a monocular depth model's, which is known only up
+    to a scale and shift that change from frame to frame.
+
+    pred, measured (T, N) disparities (1 / depth) of points; valid (T, N) bool; weight (N,) or None. Returns () the mean over
+    frames with at least 3 valid points of 1 - the weighted Pearson correlation of pred and measured: 0 when they
+    agree up to any positive scale and any shift, 2 when the depth order is mirrored.
+    """
+    w = valid.to(pred.dtype) if weight is None else valid.to(pred.dtype) * weight
+    n = w.sum(-1, keepdim=True).clamp_min(eps)
+    dp = pred - (w * pred).sum(-1, keepdim=True) / n
+    dm = measured - (w * measured).sum(-1, keepdim=True) / n
+    cov = (w * dp * dm).sum(-1)
+    var = (w * dp * dp).sum(-1) * (w * dm * dm).sum(-1)
+    corr = cov / (var + eps * eps).sqrt()
+    used = valid.sum(-1) >= 3
+    return (1.0 - corr)[used].sum() / used.sum().clamp_min(1)
+

@@ -4,8 +4,8 @@ Unknowns are frames 1..T-1 (frame 0 is the rest pose): local quaternions (T-1, J
 the root rotation, about the root joint) and the root translation (T-1, 3). Every iteration poses all frames at
 once (FK from :mod:`services.rig.kinematics`, top-k skinning of surface samples from :mod:`.deform`), projects them
 and sums: point tracks (vertices and joint anchors), the two-way silhouette chamfer, optionally optical flow at
-the points the current estimate shows (off by default: it did not help on the benchmark), and the paper's temporal
-priors. The schedule follows the paper (AdamW, linear warm-up then linear decay, gradient clipping at 1,
+the points the current estimate shows (off by default: it did not help on the benchmark), where the user gives a
+monocular depth model the agreement of the visible samples' disparity with it, and the paper's temporal priors. The schedule follows the paper (AdamW, linear warm-up then linear decay, gradient clipping at 1,
 best-state reset) and adds coarse-to-fine stages: few samples on small masks first, then more on larger ones.
 
 Image-space terms are in pixels of a ``reference`` resolution (256 on the long side), whatever resolution each
@@ -25,8 +25,8 @@ import torch
 from services.animation import losses
 from services.animation.camera import Camera
 from services.animation.deform import SurfacePoints, joint_transforms, skin
-from services.animation.silhouette import (MaskTarget, coverage_pairs, coverage_term, outside_term, sample_density,
-                                           signed_distance)
+from services.animation.silhouette import (MaskTarget, coverage_pairs, coverage_term, outside_term, sample_at,
+                                           sample_density, signed_distance)
 from services.animation.visibility import point_visible
 
 REFERENCE = 256.0
@@ -55,6 +55,8 @@ class Weights:
     outside: float = 3.0     # the two silhouette terms: 3 beat 1 on 8 of the 9 benchmark clips (front views most)
     coverage: float = 3.0
     flow: float = 0.0        # off: on the benchmark clips DIS flow made the joints worse at 0.5 and at 0.1
+    depth: float = 10.0      # with a depth model: on true depth, the 9-clip bench went 3.41 -> 2.71 %; 20 and 30
+                             # were no better, 100 and 300 much worse
     smooth: float = 0.2      # lambda_s, on rotation smoothness + 10 x acceleration
     coherence: float = 10.0  # lambda_c
     root: float = 1.0        # lambda_r, on root translation (normalised units) and root rotation smoothness
@@ -84,7 +86,8 @@ class Config:
 class Observations:
     """2-D evidence for T frames. ``camera`` at the resolution of ``tracks`` (T, N, 2) pixels, ``valid`` (T, N)
     bool, ``track_weight`` (N,) per-track weight; ``masks`` (T, H, W) bool at any resolution with the camera's
-    aspect ratio; ``flow`` (T-1, H', W', 2) forward flow in pixels at its own resolution, or None."""
+    aspect ratio; ``flow`` (T-1, H', W', 2) forward flow in pixels at its own resolution, or None; ``depth``
+    (T, H'', W'') disparity (1 / depth, up to a per-frame scale and shift) at its own resolution, or None."""
 
     camera: Camera
     tracks: np.ndarray
@@ -92,6 +95,7 @@ class Observations:
     track_weight: np.ndarray
     masks: np.ndarray
     flow: np.ndarray | None = None
+    depth: np.ndarray | None = None
 
 
 def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, track_points: SurfacePoints,
@@ -108,6 +112,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
     T, J = obs.tracks.shape[0], len(parents)
     jt = torch.as_tensor(joints, dtype=torch.float32)
     cam = obs.camera
+    w = config.weights
     track_scale = REFERENCE / max(cam.width, cam.height)
     tracks = torch.as_tensor(obs.tracks, dtype=torch.float32) * track_scale
     valid = torch.as_tensor(obs.valid)
@@ -116,12 +121,14 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
     if use_flow:
         flow = torch.as_tensor(obs.flow, dtype=torch.float32).permute(0, 3, 1, 2)  # (T-1, 2, h, w)
         flow_scale = obs.flow.shape[2] / cam.width  # track pixels -> flow pixels
+    use_depth = obs.depth is not None and w.depth > 0
+    if use_depth:
+        disparity = torch.as_tensor(obs.depth, dtype=torch.float32).unsqueeze(1)  # (T, 1, h, w)
 
     q = torch.zeros(T - 1, J, 4)
     q[..., 3] = 1.0
     q.requires_grad_(True)
     tr = torch.zeros(T - 1, 3, requires_grad=True)
-    w = config.weights
     curves: dict[str, list[float]] = {}
     total_iters = sum(s.iterations for s in config.stages)
     done, t0 = 0, time.perf_counter()
@@ -151,15 +158,20 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
                 seen &= signed_distance(uv_v, target.sdf) < -0.5  # on the object in the video too
             flow_visible = seen[:-1]
 
-        pairs = None
+        pairs = shown = None
 
         def loss_fn(refresh: bool):
-            nonlocal pairs
+            nonlocal pairs, shown
             qf, tf = full()
             R, t, _ = joint_transforms(jt, parents, qf, tf)
-            uv_s, _ = scam.project(skin(sub, R, t))
+            uv_s, z_s = scam.project(skin(sub, R, t))
             if refresh or pairs is None:
                 pairs = coverage_pairs(uv_s, target, radius)
+                if use_depth:  # samples the estimate shows, well inside the video's mask
+                    with torch.no_grad():
+                        shown = point_visible(uv_s, z_s, uv_s, z_s, cell=1.5 / math.sqrt(density),
+                                              tol=config.depth_tolerance)
+                        shown &= signed_distance(uv_s, target.sdf) < -1.5
             uv_t, _ = cam.project(skin(track_points, R, t))
             uv_t = uv_t * track_scale
             terms = {
@@ -176,6 +188,11 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
                 terms["flow"] = losses.flow_term(uv_t * (flow_scale / track_scale), flow, flow_visible) \
                     * (REFERENCE / max(flow.shape[-2:]))
                 total = total + w.flow * terms["flow"]
+            if use_depth:
+                with torch.no_grad():
+                    seen = sample_at(disparity, uv_s * (disparity.shape[-1] / scam.width))
+                terms["depth"] = losses.depth_term(1.0 / z_s.clamp_min(1e-4), seen, shown)
+                total = total + w.depth * terms["depth"]
             return total, terms
 
         def make_opt():

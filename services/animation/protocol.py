@@ -93,13 +93,7 @@ def tube_case(*, camera: str = "front", background: str = "white", seconds: floa
 
 def render_case(case: Case, size: int = 512) -> np.ndarray:
     """(T, size, size, 3) uint8 RGB frames of the case's true motion."""
-    shift = camera_frame(case.mesh.vertices)
-    V = shift.apply(case.mesh.vertices).astype(np.float32)
-    rig = case.rig
-    posed, _ = pose_mesh(V, rig.weights, shift.apply(rig.joints), rig.parents, case.motion.rotations,
-                         case.motion.root_translation * shift.scale)
-    cam = from_preset(case.camera, size, size)
-    faces = np.asarray(case.mesh.faces)
+    V, posed, cam, faces = _posed(case, case.motion, case.motion.num_frames, size)
     if case.renderer == "raster":
         colors = synthetic.checker_colors(V, faces)
         frames, sils = synthetic.render_posed(posed, faces, cam, colors)
@@ -115,15 +109,40 @@ def render_case(case: Case, size: int = 512) -> np.ndarray:
     return frames
 
 
-def run_case(case: Case, *, size: int = 512, config: AnimateConfig = AnimateConfig(), workdir=None) -> dict:
-    """Render, write an MP4, recover and measure. Returns the figures and the animate report's summary."""
+def true_disparity(case: Case, size: int = 512) -> np.ndarray:
+    """(T, size, size) float32 1 / camera depth of the case's true motion, 0 off the object: what a perfect
+    monocular depth model would see (faces drawn flat at their mean depth)."""
+    _, posed, cam, faces = _posed(case, case.motion, case.motion.num_frames, size)
+    out = np.zeros((len(posed), size, size), np.float32)
+    for i, X in enumerate(posed):
+        with torch.no_grad():
+            uv, z = (a.numpy() for a in cam.project(torch.as_tensor(X)))
+        ids = raster.face_ids(uv, z, faces, size, size)
+        hit = ids >= 0
+        out[i][hit] = 1.0 / z[faces].mean(axis=1)[ids[hit]]
+    return out
+
+
+def run_case(case: Case, *, size: int = 512, config: AnimateConfig = AnimateConfig(), workdir=None,
+             oracle_depth: bool = False) -> dict:
+    """Render, write an MP4, recover and measure. Returns the figures and the animate report's summary.
+    ``oracle_depth``: give the fit the true disparity as its depth model's output (an upper bound for the depth
+    term)."""
     frames = render_case(case, size)
+    depth = None
+    if oracle_depth:
+        truth_maps = true_disparity(case, size)
+        step = case.motion.fps / case.fps
+
+        def depth(clip_frames, on_frame=None):  # the recovered frames are the video's frames at round(i * step)
+            idx = np.minimum(np.round(np.arange(len(clip_frames)) * step).astype(int), len(truth_maps) - 1)
+            return truth_maps[idx]
     with tempfile.TemporaryDirectory(dir=workdir) as tmp:
         video = Path(tmp) / "clip.mp4"
         write_video(video, frames, case.motion.fps)
         t0 = time.perf_counter()
         motion, report = animate(case.mesh, case.rig, video, camera=case.camera, fps=case.fps,
-                                 max_seconds=case.motion.num_frames / case.motion.fps, config=config)
+                                 max_seconds=case.motion.num_frames / case.motion.fps, config=config, depth=depth)
         seconds = time.perf_counter() - t0
     at = np.round(motion.times * case.motion.fps).astype(int)
     at = at[at < case.motion.num_frames]
@@ -145,6 +164,7 @@ def run_case(case: Case, *, size: int = 512, config: AnimateConfig = AnimateConf
         "iou_min": float(per_frame.min()), "jitter_ratio": jitter_ratio(rec, gt, 1e-3 * diagonal), "seconds": seconds,
         "iou_video_masks": report["iou_mean"], "track_error_px": report["track_error_mean_px"],
         "mask_method": report["evidence"]["mask_method"], "timings": report["timings"],
+        "loss_curves": report["loss_curves"],
     }
 
 
@@ -183,13 +203,18 @@ def _joints(rig: Rig, motion: Motion, T: int) -> np.ndarray:
     return j.numpy()
 
 
-def _silhouettes(case: Case, motion: Motion, T: int, size: int) -> np.ndarray:
+def _posed(case: Case, motion: Motion, T: int, size: int):
+    """(rest vertices (V, 3) and posed ones (T, V, 3) in the camera's world frame, the case's camera at ``size``,
+    faces (F, 3))."""
     shift = camera_frame(case.mesh.vertices)
     V = shift.apply(case.mesh.vertices).astype(np.float32)
     posed, _ = pose_mesh(V, case.rig.weights, shift.apply(case.rig.joints), case.rig.parents,
                          motion.rotations[:T], motion.root_translation[:T] * shift.scale)
-    cam = from_preset(case.camera, size, size)
-    faces = np.asarray(case.mesh.faces)
+    return V, posed, from_preset(case.camera, size, size), np.asarray(case.mesh.faces)
+
+
+def _silhouettes(case: Case, motion: Motion, T: int, size: int) -> np.ndarray:
+    _, posed, cam, faces = _posed(case, motion, T, size)
     out = []
     for X in posed:
         with torch.no_grad():

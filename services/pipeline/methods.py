@@ -46,6 +46,18 @@ def preferred_by_auto(checkpoint: Path) -> bool:
     return metrics.is_file() and bool(json.loads(metrics.read_text()).get("auto"))
 
 
+def depth_model_path(name: str, settings: Settings) -> Path:
+    """The user-installed monocular depth model ``{models_dir}/depth/{name}.onnx`` (``name`` is a plain file stem,
+    checked by the API's schema)."""
+    folder = Path(settings.models_dir) / "depth"
+    path = folder / f"{name}.onnx"
+    if "/" in name or "\\" in name or name.startswith(".") or not path.is_file():
+        have = sorted(p.stem for p in folder.glob("*.onnx")) if folder.is_dir() else []
+        raise MethodUnavailable(f"no depth model {name!r} in {folder} (installed: {', '.join(have) or 'none'}); "
+                                f"drop NAME.onnx there or leave depth_model out")
+    return path
+
+
 def _listing(kind: str, settings: Settings) -> tuple[Path | None, bool, Path | None]:
     """(newest checkpoint of ours or None, whether ``auto`` prefers it, official file or None), cached for
     LISTING_TTL_S."""

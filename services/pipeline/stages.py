@@ -88,11 +88,12 @@ def animate_stage(ctx: StageContext) -> None:
     asset = read_skinned(rig_path)
     video_path, _ = ctx.fetch_upload(ctx.job.inputs["video"])
     opts = ctx.options
+    depth = _depth_model(ctx) if opts.get("depth_model") else None
     try:
         motion, report, preview = animate(
             asset.mesh, asset.rig, video_path, camera=opts.get("camera", "auto"), fps=float(opts.get("fps", 10)),
             max_seconds=float(opts.get("max_seconds", 5)), progress=lambda p: ctx.progress(p * 0.95),
-            should_cancel=ctx.should_cancel, workdir=ctx.workdir)
+            should_cancel=ctx.should_cancel, workdir=ctx.workdir, depth=depth)
     except AnimationCancelled:
         raise Cancelled() from None
     ctx.check_cancel()
@@ -101,6 +102,17 @@ def animate_stage(ctx: StageContext) -> None:
     ctx.put_output("animated.glb", "animated_mesh", GLB, data)
     ctx.put_output("preview.mp4", "preview_video", "video/mp4", preview)
     ctx.put_output("report.json", "report", "application/json", json.dumps(report).encode())
+
+
+def _depth_model(ctx: StageContext):
+    from services.animation.depth import DepthModel, DepthModelConfig, DepthModelError
+    from services.pipeline.methods import depth_model_path
+
+    path = _method(depth_model_path, ctx.options["depth_model"], ctx.settings)
+    try:
+        return DepthModel(path, DepthModelConfig(output=ctx.options.get("depth_output", "disparity")))
+    except DepthModelError as exc:
+        raise StageFailed("model_unavailable", str(exc)) from None
 
 
 def render_stage(ctx: StageContext) -> None:

@@ -44,6 +44,12 @@ def test_bad_job_requests(harness):
     assert_problem(missing, 422, "model_unavailable")
     assert "puppeteer_skin" in missing.json()["detail"]  # says which file to install
     assert_problem(rig_job(harness, mesh["id"], options={"skeleton_decoding": "sloppy"}), 422, "validation_error")
+    animate = {"type": "pipeline", "inputs": {"mesh": mesh["id"], "video": video["id"]}}
+    missing = c.post("/v1/jobs", json={**animate, "options": {"depth_model": "depth_anything"}})
+    assert_problem(missing, 422, "model_unavailable")
+    assert "installed: none" in missing.json()["detail"]
+    for bad in ("../secrets", ".hidden", "a/b", ""):
+        assert_problem(c.post("/v1/jobs", json={**animate, "options": {"depth_model": bad}}), 422, "validation_error")
     assert_problem(c.post("/v1/jobs", content=b"{not json", headers={"content-type": "application/json"}),
                    422, "validation_error")
     assert_problem(c.post("/v1/jobs", json={"type": "animate", "inputs": {"rig": mesh["id"], "video": video["id"]}}),
@@ -140,3 +146,15 @@ def test_health(harness):
     assert harness.client.get("/healthz").json()["status"] == "ok"
     r = harness.client.get("/readyz")
     assert r.status_code == 200 and set(r.json()["checks"]) == {"database", "blob_store", "broker"}
+
+
+def test_an_installed_depth_model_is_accepted_by_name(harness):
+    depth = harness.settings.models_dir / "depth"
+    depth.mkdir(parents=True)
+    (depth / "dav2_small.onnx").write_bytes(b"checked by the animate worker, not by the API")
+    mesh = harness.upload_ok(CUBE_OBJ, "c.obj")
+    video = harness.upload_ok(FISH_VIDEO.read_bytes(), "v.mp4")
+    r = harness.client.post("/v1/jobs", json={"type": "pipeline", "inputs": {"mesh": mesh["id"], "video": video["id"]},
+                                              "options": {"depth_model": "dav2_small", "depth_output": "depth"}})
+    assert r.status_code == 202, r.text
+    assert r.json()["options"]["depth_model"] == "dav2_small" and r.json()["options"]["depth_output"] == "depth"

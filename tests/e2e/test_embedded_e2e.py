@@ -81,3 +81,39 @@ def test_pipeline_rigs_then_animates_from_the_video(service):
     assert report["info"]["animationCount"] == 1
     fit = service.client.get(outputs["report.json"]["url"]).json()
     assert fit["frames"] == 10 and fit["iou_mean"] > 0.8
+
+
+def test_animate_with_a_user_installed_depth_model(tmp_path):
+    """A monocular depth model (ONNX) dropped into the models folder is offered by name and used by the animate
+    worker: its output adds the depth term to the fit (the fixture's "disparity" is the frames' brightness)."""
+    depth_dir = tmp_path / "models" / "depth"
+    depth_dir.mkdir(parents=True)
+    (depth_dir / "brightness.onnx").write_bytes((REPO / "tests" / "fixtures" / "depth" / "brightness.onnx").read_bytes())
+    s = Service({"PUPPETEER3D_DATA_DIR": str(tmp_path / "data"), "PUPPETEER3D_MODELS_DIR": str(tmp_path / "models")},
+                tmp_path)
+    try:
+        s.wait_ready()
+        mesh, video = REPO / "examples" / "fish" / "fish.glb", REPO / "examples" / "fish" / "input.mp4"
+        ids = {name: s.client.post("/v1/uploads", files={"file": (p.name, p.read_bytes())}).json()["id"]
+               for name, p in (("mesh", mesh), ("video", video))}
+        spec = {"type": "pipeline", "inputs": ids, "options": {"max_seconds": 1, "fps": 5, "depth_model": "nope"}}
+        refused = s.client.post("/v1/jobs", json=spec)
+        assert refused.status_code == 422 and refused.json()["code"] == "model_unavailable"
+        assert "brightness" in refused.json()["detail"]  # lists what is installed
+        spec["options"]["depth_model"] = "brightness"
+        done = s.poll(s.client.post("/v1/jobs", json=spec).json()["id"], timeout_s=600)
+        assert done["status"] == "succeeded", done["error"]
+        outputs = {o["name"]: o for o in done["outputs"]}
+        fit = s.client.get(outputs["report.json"]["url"]).json()
+        assert fit["timings"]["depth"] > 0 and len(fit["loss_curves"]["depth"]) > 0
+        assert validate_glb(s.client.get(outputs["animated.glb"]["url"]).content)["issues"]["numErrors"] == 0
+        # a file that is not a depth model fails the job with a clear error, and the worker goes on
+        (depth_dir / "junk.onnx").write_bytes(b"not a model")
+        spec["options"]["depth_model"] = "junk"
+        failed = s.poll(s.client.post("/v1/jobs", json=spec).json()["id"], timeout_s=600)
+        assert failed["status"] == "failed" and failed["error"]["code"] == "model_unavailable"
+        assert "junk.onnx: not a loadable ONNX model" in failed["error"]["message"]
+        spec["options"]["depth_model"] = "brightness"
+        assert s.poll(s.client.post("/v1/jobs", json=spec).json()["id"], timeout_s=600)["status"] == "succeeded"
+    finally:
+        s.stop()

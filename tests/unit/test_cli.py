@@ -55,3 +55,19 @@ def test_eval_animation_scores_a_folder(tmp_path, fixtures_dir):
     assert result["summary"]["count"] == 1 and set(result["summary"]) >= {"iou", "joint_error_pct", "jitter_ratio",
                                                                           "seconds_per_clip"}
     assert result["summary"]["iou"] > 0.8
+
+
+def test_animate_with_a_depth_model_writes_the_glb_preview_and_report(tmp_path):
+    rigged, out = tmp_path / "rigged.glb", tmp_path / "animated.glb"
+    cli("rig", REPO / "examples" / "fish" / "fish.glb", "-o", rigged, "--skeleton", "geometric", "--skin", "geometric")
+    depth = REPO / "tests" / "fixtures" / "depth" / "brightness.onnx"
+    cli("animate", rigged, REPO / "examples" / "fish" / "input.mp4", "-o", out, "--fps", "5", "--max-seconds", "1",
+        "--depth-model", depth)
+    assert validate_glb(out)["info"]["animationCount"] == 1
+    report = json.loads(out.with_suffix(".report.json").read_text())
+    assert report["frames"] == 5 and "depth" in report["loss_curves"] and report["timings"]["depth"] > 0
+    assert out.with_suffix(".preview.mp4").stat().st_size > 0
+    bad = cli("animate", rigged, REPO / "examples" / "fish" / "input.mp4", "-o", tmp_path / "x.glb",
+              "--depth-model", tmp_path / "missing.onnx", check=False)
+    assert bad.returncode != 0 and "missing.onnx: not a loadable ONNX model" in bad.stderr
+    assert not (tmp_path / "x.glb").exists()
