@@ -1,7 +1,7 @@
 """The Celery application: one queue per stage, settings for long CPU tasks that must never be lost.
 
-Embedded mode (no ``REDIS_URL``) uses kombu's filesystem transport under the data directory, so
-``puppeteer3d serve`` needs no server. The job store, not Celery's result backend, is the source of truth.
+Embedded mode (no ``REDIS_URL``) uses kombu's filesystem transport under the data directory (with the locking fix of
+:mod:`workers.filesystem_broker`), so ``puppeteer3d serve`` needs no server. The job store, not Celery's result backend, is the source of truth.
 """
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ from celery import Celery
 from kombu import Queue
 
 from services.pipeline.flow import QUEUES, WEBHOOK_QUEUE
+from workers import filesystem_broker
 from services.settings import Settings
 
 
@@ -21,7 +22,7 @@ def make_celery(settings: Settings | None = None) -> Celery:
         folder = settings.broker_dir
         for sub in ("queue", "processed", "control"):
             (folder / sub).mkdir(parents=True, exist_ok=True)
-        broker = "filesystem://"
+        broker = f"{filesystem_broker.ALIAS}://"
         transport = {"data_folder_in": str(folder / "queue"), "data_folder_out": str(folder / "queue"),
                      "processed_folder": str(folder / "processed"), "control_folder": str(folder / "control"),
                      "store_processed": False}
