@@ -46,6 +46,7 @@ services:
     restart: "no"
 
   api:
+    restart: unless-stopped  # a crashed or OOM-killed process comes back; its jobs are redelivered
     build: {<<: *app-build, dockerfile: docker/Dockerfile.api}
     # one HTTP server process per core (the rate limit is shared through Redis)
     environment: {<<: *app-env, P3D_API_PROCESSES: "2"}
@@ -53,22 +54,26 @@ services:
     depends_on: *app-depends
 
   worker-skeleton:
+    restart: unless-stopped
     build: {<<: *app-build, dockerfile: docker/Dockerfile.worker-skeleton}
     environment: *app-env
     depends_on: *app-depends
 
   worker-skin:
+    restart: unless-stopped
     build: {<<: *app-build, dockerfile: docker/Dockerfile.worker-skin}
     environment: *app-env
     depends_on: *app-depends
 
   worker-animate:
+    restart: unless-stopped
     build: {<<: *app-build, dockerfile: docker/Dockerfile.worker-animate}
     environment: *app-env
     depends_on: *app-depends
 
   # webhook deliveries (signed, retried with backoff): a thread-pool worker on the 'webhooks' queue
   worker-webhooks:
+    restart: unless-stopped
     build: {<<: *app-build, dockerfile: docker/Dockerfile.worker-skeleton}
     entrypoint: ["puppeteer3d", "worker", "--queue", "webhooks", "--pool", "threads", "--concurrency", "4"]
     healthcheck:

@@ -9,10 +9,13 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
 WORKER_SHUTDOWN_S = 20.0
+WORKER_RESTART_S = 5.0
+_restarting = threading.Lock()
 
 
 def _serve(args) -> int:
@@ -34,7 +37,8 @@ def _serve(args) -> int:
     print(f"job store: {settings.effective_database_url.split('@')[-1]}; blobs: "
           f"{settings.s3_endpoint_url or settings.blob_dir}; broker: {'redis' if settings.redis_url else settings.broker_dir}",
           flush=True)
-    workers = []
+    workers: list[subprocess.Popen] = []
+    stop = threading.Event()
     if not args.no_workers:
         from services.pipeline.flow import QUEUES, WEBHOOK_QUEUE
 
@@ -42,13 +46,15 @@ def _serve(args) -> int:
         commands = [["--queue", q] for q in QUEUES]
         # webhook deliveries wait on the network: threads, no prefork children
         commands.append(["--queue", WEBHOOK_QUEUE, "--pool", "threads", "--concurrency", "4"])
-        for extra in commands:
-            # each worker leads its own process group, so stopping it also stops its pool children
-            workers.append(subprocess.Popen([sys.executable, "-m", "api.cli", "worker", *extra], cwd=REPO, env=env,
-                                            start_new_session=True, preexec_fn=_die_with_parent))
+
+        def start(extra):  # each worker leads its own process group, so stopping it also stops its pool children
+            return subprocess.Popen([sys.executable, "-m", "api.cli", "worker", *extra], cwd=REPO, env=env,
+                                    start_new_session=True, preexec_fn=_die_with_parent)
+
+        workers.extend(start(extra) for extra in commands)
+        threading.Thread(target=_supervise, args=(workers, commands, start, stop), daemon=True).start()
     from workers.tasks import enqueue
 
-    stop = threading.Event()
     threading.Thread(target=run_forever, args=(backend, enqueue, stop), daemon=True).start()
     # uvicorn re-raises SIGTERM/SIGINT after its graceful shutdown; with a Python handler installed that becomes
     # SystemExit here, so the finally below still stops the workers
@@ -63,8 +69,23 @@ def _serve(args) -> int:
             uvicorn.run(create_app(settings, backend=backend), host=args.host, port=args.port, log_level="warning")
     finally:
         stop.set()
-        stop_groups(workers, grace_s=WORKER_SHUTDOWN_S)
+        with _restarting:  # no worker is being replaced while they are stopped
+            stop_groups(workers, grace_s=WORKER_SHUTDOWN_S)
     return 0
+
+
+def _supervise(workers: list, commands: list, start, stop: threading.Event, poll_s: float = 1.0) -> None:
+    """Restart any worker of ``serve`` that exits while the server runs (a crash, the OOM killer), at most once
+    per WORKER_RESTART_S each: its queue would otherwise wait forever. The jobs it held are redelivered (acks
+    late) or resumed by the sweeper."""
+    last = [0.0] * len(workers)
+    while not stop.wait(poll_s):
+        with _restarting:
+            for i, p in enumerate(workers):
+                if p.poll() is not None and not stop.is_set() and time.monotonic() - last[i] >= WORKER_RESTART_S:
+                    print(f"worker {' '.join(commands[i])} exited with {p.returncode}; restarting it", flush=True)
+                    last[i] = time.monotonic()
+                    workers[i] = start(commands[i])
 
 
 def _die_with_parent() -> None:

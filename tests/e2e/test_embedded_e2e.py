@@ -117,3 +117,32 @@ def test_animate_with_a_user_installed_depth_model(tmp_path):
         assert s.poll(s.client.post("/v1/jobs", json=spec).json()["id"], timeout_s=600)["status"] == "succeeded"
     finally:
         s.stop()
+
+
+def _worker_pid(service, queue: str) -> int | None:
+    """The pid of ``serve``'s worker child for ``queue``, from /proc."""
+    from pathlib import Path
+
+    for task in Path(f"/proc/{service.proc.pid}/task").iterdir():
+        for pid in (task / "children").read_text().split():
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+            if b"worker" in cmd and queue.encode() in cmd:
+                return int(pid)
+    return None
+
+
+def test_a_killed_worker_is_restarted_and_its_queue_served(service):
+    import os
+    import signal
+
+    old = _worker_pid(service, "skeleton")
+    assert old is not None
+    os.killpg(old, signal.SIGKILL)  # as the OOM killer would: no warm shutdown
+    mesh = REPO / "examples" / "fish" / "fish.glb"
+    up = service.client.post("/v1/uploads", files={"file": ("fish.glb", mesh.read_bytes())}).json()
+    job = service.client.post("/v1/jobs", json={"type": "rig", "inputs": {"mesh": up["id"]}}).json()
+    done = service.poll(job["id"], timeout_s=300)
+    assert done["status"] == "succeeded", done["error"]
+    new = _worker_pid(service, "skeleton")
+    assert new is not None and new != old
+    assert b"worker --queue skeleton exited with -9; restarting it" in open(service.log.name, "rb").read()

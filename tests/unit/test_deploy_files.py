@@ -35,6 +35,7 @@ def test_compose_wires_every_service_with_health_checks():
         assert env["REDIS_URL"].startswith("redis://redis:") and "@postgres:" in env["DATABASE_URL"]
         assert env["S3_ENDPOINT_URL"] == "http://minio:9000"
         assert all(c["condition"] == "service_healthy" for c in svc["depends_on"].values())
+        assert svc["restart"] == "unless-stopped"  # a crashed worker must come back, or its queue waits forever
 
 
 def test_every_dockerfile_copies_existing_paths_and_runs_a_real_command():
