@@ -39,12 +39,13 @@ class Cancelled(RuntimeError):
 @dataclass(frozen=True)
 class Stage:
     """``mask_side`` long side of the masks in pixels; ``samples`` silhouette samples used; ``iterations``;
-    ``lr`` peak learning rate."""
+    ``lr`` peak learning rate; ``priors`` scales the temporal priors' weights (smooth, coherence, root)."""
 
     mask_side: int
     samples: int
     iterations: int
     lr: float
+    priors: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -68,8 +69,12 @@ class Config:
     stage's lr, then linear decay to ``min_lr``), gradient clipping at ``clip``, and the paper's reset to the best
     state when the loss exceeds ``blowup`` times the best or has not improved for ``patience`` steps."""
 
-    # the 256-px stage (and filled mask holes) took the 9-clip bench from 3.98 to 3.47 % joint error, IoU 0.941 to 0.950
-    stages: tuple[Stage, ...] = (Stage(64, 1200, 80, 3e-2), Stage(128, 2400, 60, 1e-2), Stage(256, 4800, 60, 5e-3))
+    # the 256-px stage (and filled mask holes) took the 9-clip bench from 3.98 to 3.47 % joint error, IoU 0.941 to 0.950;
+    # weaker temporal priors (x0.1 in the first stage, x0.3 after) from 3.40 to 3.14 %, IoU 0.951 to 0.955: early
+    # frames, where the motion is small and its direction out of the image plane unseen, no longer hold the later
+    # ones (x0.1 only in the first stage: 3.22 %; x0.3 in all: 3.17 %)
+    stages: tuple[Stage, ...] = (Stage(64, 1200, 80, 3e-2, priors=0.1), Stage(128, 2400, 60, 1e-2, priors=0.3),
+                                 Stage(256, 4800, 60, 5e-3, priors=0.3))
     weights: Weights = field(default_factory=Weights)
     warmup: int = 10
     min_lr: float = 1e-5
@@ -183,7 +188,8 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
                 "root": losses.translation_smoothness(tf) + losses.rotation_smoothness(qf[:, 0]),
             }
             total = (w.track * terms["track"] + w.outside * terms["outside"] + w.coverage * terms["coverage"]
-                     + w.smooth * terms["rotation"] + w.coherence * terms["coherence"] + w.root * terms["root"])
+                     + stage.priors * (w.smooth * terms["rotation"] + w.coherence * terms["coherence"]
+                                       + w.root * terms["root"]))
             if use_flow:
                 terms["flow"] = losses.flow_term(uv_t * (flow_scale / track_scale), flow, flow_visible) \
                     * (REFERENCE / max(flow.shape[-2:]))
