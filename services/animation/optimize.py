@@ -56,7 +56,8 @@ class Weights:
     outside: float = 3.0     # the two silhouette terms: 3 beat 1 on 8 of the 9 benchmark clips (front views most)
     coverage: float = 3.0
     flow: float = 0.0        # off: on the benchmark clips DIS flow made the joints worse at 0.5 and at 0.1
-    depth: float = 10.0      # with a depth model: on true depth, the 9-clip bench went 3.41 -> 2.71 %; 20 and 30
+    depth: float = 10.0      # with a depth model: on true depth, the 9-clip bench went 3.41 -> 2.71 % (at the first
+                             # visibility tolerance); 20 and 30
                              # were no better, 100 and 300 much worse
     smooth: float = 0.2      # lambda_s, on rotation smoothness + 10 x acceleration
     coherence: float = 10.0  # lambda_c
@@ -84,6 +85,9 @@ class Config:
     translation_lr_scale: float = 1.0
     coverage_refresh: int = 4  # iterations between re-assignments of uncovered mask-edge pixels to samples
     depth_tolerance: float = 0.1  # depth slack of the flow term's visibility test (longest side of the mesh: 1)
+    # the depth term's: with 0.1 the far side of thin bodies seen side-on counted as seen (the Fox's correlation with
+    # the true disparity was 0.4 at the true motion); 0.01 took the bench with true depth from 2.73 to 2.50 %
+    depth_term_tolerance: float = 0.01
     seed: int = 0
 
 
@@ -175,7 +179,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
                 if use_depth:  # samples the estimate shows, well inside the video's mask
                     with torch.no_grad():
                         shown = point_visible(uv_s, z_s, uv_s, z_s, cell=1.5 / math.sqrt(density),
-                                              tol=config.depth_tolerance)
+                                              tol=config.depth_term_tolerance)
                         shown &= signed_distance(uv_s, target.sdf) < -1.5
             uv_t, _ = cam.project(skin(track_points, R, t))
             uv_t = uv_t * track_scale
