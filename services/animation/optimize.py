@@ -56,9 +56,7 @@ class Weights:
     outside: float = 3.0     # the two silhouette terms: 3 beat 1 on 8 of the 9 benchmark clips (front views most)
     coverage: float = 3.0
     flow: float = 0.0        # off: on the benchmark clips DIS flow made the joints worse at 0.5 and at 0.1
-    depth: float = 10.0      # with a depth model: on true depth, the 9-clip bench went 3.41 -> 2.71 % (at the first
-                             # visibility tolerance); 20 and 30
-                             # were no better, 100 and 300 much worse
+    depth: float = 10.0      # with a depth model; on true depth 20 and 30 were no better, 100 and 300 much worse
     smooth: float = 0.2      # lambda_s, on rotation smoothness + 10 x acceleration
     coherence: float = 10.0  # lambda_c
     root: float = 1.0        # lambda_r, on root translation (normalised units) and root rotation smoothness
