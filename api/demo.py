@@ -83,8 +83,9 @@ def run_demo(out_dir: Path) -> int:
                 with open(path, "rb") as f:
                     uploads[name] = client.post("/v1/uploads", files={"file": (path.name, f)}).raise_for_status().json()
                 print(f"uploaded {path.name}: {uploads[name]['id']} ({uploads[name]['kind']})")
-            # pipeline = rig (skeleton, skin) then animate from the video
-            key = f"demo-{uploads['mesh']['sha256'][:12]}-{uploads['video']['sha256'][:12]}"
+            # pipeline = rig (skeleton, skin) then animate from the video; the key makes a retried POST safe. It is
+            # per upload: a rerun of the demo uploads again, and the same key with new inputs would be refused (422)
+            key = f"demo-{uploads['mesh']['id']}-{uploads['video']['id']}"
             job = client.post("/v1/jobs", json={"type": "pipeline", "inputs": {k: u["id"] for k, u in uploads.items()}},
                               headers={"Idempotency-Key": key}).raise_for_status().json()
             print(f"pipeline job {job['id']} accepted")

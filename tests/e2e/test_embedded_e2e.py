@@ -146,3 +146,18 @@ def test_a_killed_worker_is_restarted_and_its_queue_served(service):
     new = _worker_pid(service, "skeleton")
     assert new is not None and new != old
     assert b"worker --queue skeleton exited with -9; restarting it" in open(service.log.name, "rb").read()
+
+
+def test_the_readme_demo_runs_and_runs_again(tmp_path):
+    """`make demo` (`puppeteer3d demo`): the bundled example through the service, twice into the same folder, as a
+    user who runs the README's command again does."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "demo"
+    for run in range(2):
+        r = subprocess.run([sys.executable, "-m", "api.cli", "demo", "--out", str(out)], cwd=REPO, capture_output=True,
+                           text=True, timeout=900)
+        assert r.returncode == 0, f"run {run}: {r.stderr[-2000:]}"
+        assert "animated.glb: 0 errors" in r.stdout
+    assert validate_glb((out / "animated.glb").read_bytes())["info"]["animationCount"] == 1
