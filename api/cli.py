@@ -15,7 +15,6 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 WORKER_SHUTDOWN_S = 20.0
 WORKER_RESTART_S = 5.0
-_restarting = threading.Lock()
 
 
 def _serve(args) -> int:
@@ -38,7 +37,7 @@ def _serve(args) -> int:
           f"{settings.s3_endpoint_url or settings.blob_dir}; broker: {'redis' if settings.redis_url else settings.broker_dir}",
           flush=True)
     workers: list[subprocess.Popen] = []
-    stop = threading.Event()
+    stop, restarting = threading.Event(), threading.Lock()
     if not args.no_workers:
         from services.pipeline.flow import QUEUES, WEBHOOK_QUEUE
 
@@ -52,7 +51,8 @@ def _serve(args) -> int:
                                     start_new_session=True, preexec_fn=_die_with_parent)
 
         workers.extend(start(extra) for extra in commands)
-        threading.Thread(target=_supervise, args=(workers, commands, start, stop), daemon=True).start()
+        threading.Thread(target=_supervise, args=(workers, commands, start, stop, restarting),
+                         daemon=True).start()
     from workers.tasks import enqueue
 
     threading.Thread(target=run_forever, args=(backend, enqueue, stop), daemon=True).start()
@@ -69,18 +69,19 @@ def _serve(args) -> int:
             uvicorn.run(create_app(settings, backend=backend), host=args.host, port=args.port, log_level="warning")
     finally:
         stop.set()
-        with _restarting:  # no worker is being replaced while they are stopped
+        with restarting:  # no worker is being replaced while they are stopped
             stop_groups(workers, grace_s=WORKER_SHUTDOWN_S)
     return 0
 
 
-def _supervise(workers: list, commands: list, start, stop: threading.Event, poll_s: float = 1.0) -> None:
+def _supervise(workers: list, commands: list, start, stop: threading.Event, restarting: threading.Lock,
+               poll_s: float = 1.0) -> None:
     """Restart any worker of ``serve`` that exits while the server runs (a crash, the OOM killer), at most once
     per WORKER_RESTART_S each: its queue would otherwise wait forever. The jobs it held are redelivered (acks
     late) or resumed by the sweeper."""
     last = [0.0] * len(workers)
     while not stop.wait(poll_s):
-        with _restarting:
+        with restarting:
             for i, p in enumerate(workers):
                 if p.poll() is not None and not stop.is_set() and time.monotonic() - last[i] >= WORKER_RESTART_S:
                     print(f"worker {' '.join(commands[i])} exited with {p.returncode}; restarting it", flush=True)

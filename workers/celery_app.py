@@ -1,7 +1,8 @@
 """The Celery application: one queue per stage, settings for long CPU tasks that must never be lost.
 
-Embedded mode (no ``REDIS_URL``) uses kombu's filesystem transport under the data directory (with the locking fix of
-:mod:`workers.filesystem_broker`), so ``puppeteer3d serve`` needs no server. The job store, not Celery's result backend, is the source of truth.
+Embedded mode (no ``REDIS_URL``) uses kombu's filesystem transport under the data directory (with the locking fix
+of :mod:`workers.filesystem_broker`), so ``puppeteer3d serve`` needs no server. The job store, not Celery's result
+backend, is the source of truth.
 """
 from __future__ import annotations
 
@@ -9,8 +10,8 @@ from celery import Celery
 from kombu import Queue
 
 from services.pipeline.flow import QUEUES, WEBHOOK_QUEUE
-from workers import filesystem_broker
 from services.settings import Settings
+from workers import filesystem_broker
 
 
 def make_celery(settings: Settings | None = None) -> Celery:

@@ -58,7 +58,8 @@ def animate(mesh, rig: Rig, video_path, *, camera: str = "auto", fps: float = 10
     when ``should_cancel()`` returns True the call raises :class:`Cancelled` (checked at least once per
     optimiser iteration and per video frame). ``depth``: a monocular depth model, ``depth(frames (T, H, W, 3) uint8,
     on_frame=callback) -> (T, H', W')`` disparity up to a per-frame scale and shift (a
-    :class:`services.animation.depth.DepthModel`), whose output adds the depth term to the fit. Returns (motion at ``fps`` in the mesh's frame, report).
+    :class:`services.animation.depth.DepthModel`), whose output adds the depth term to the fit. Returns (motion at
+    ``fps`` in the mesh's frame, report).
     """
     threads = torch.get_num_threads()
     torch.set_num_threads(config.threads)

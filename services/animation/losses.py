@@ -7,7 +7,8 @@ has a gradient everywhere.
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
+
+from services.animation.silhouette import sample_at
 
 
 def charbonnier(residual: torch.Tensor, eps: float) -> torch.Tensor:
@@ -29,11 +30,8 @@ def flow_term(pred: torch.Tensor, flow: torch.Tensor, visible: torch.Tensor, eps
     pred (T, N, 2) pixels at the flow's resolution; flow (T-1, 2, H, W) forward flow (frame t to t+1);
     visible (T-1, N) bool, points seen in frame t. Returns () mean Charbonnier residual in pixels.
     """
-    H, W = flow.shape[-2:]
     p = pred[:-1]
-    grid = torch.stack([p[..., 0] * (2.0 / (W - 1)) - 1.0, p[..., 1] * (2.0 / (H - 1)) - 1.0], dim=-1)
-    measured = F.grid_sample(flow, grid.unsqueeze(1), mode="bilinear", padding_mode="border", align_corners=True)
-    measured = measured[:, :, 0].transpose(1, 2)  # (T-1, N, 2)
+    measured = sample_at(flow, p).transpose(1, 2)  # (T-1, N, 2)
     return track_term(pred[1:] - p, measured, visible, eps=eps)
 
 
@@ -87,16 +85,15 @@ def translation_smoothness(x: torch.Tensor) -> torch.Tensor:
     return (x[1:] - x[:-1]).pow(2).sum(-1).mean()
 
 
-def depth_term(pred: torch.Tensor, measured: torch.Tensor, valid: torch.Tensor, weight: torch.Tensor | None = None,
-               eps: float = 1e-6) -> torch.Tensor:
-    """Agreement of the fitted disparity of tracked points with a monocular depth model's, which is known only up
+def depth_term(pred: torch.Tensor, measured: torch.Tensor, valid: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
+    """Agreement of the fitted disparity of surface points with a monocular depth model's, which is known only up
     to a scale and shift that change from frame to frame.
 
-    pred, measured (T, N) disparities (1 / depth) of points; valid (T, N) bool; weight (N,) or None. Returns () the mean over
-    frames with at least 3 valid points of 1 - the weighted Pearson correlation of pred and measured: 0 when they
-    agree up to any positive scale and any shift, 2 when the depth order is mirrored.
+    pred, measured (T, N) disparities (1 / depth) of points; valid (T, N) bool. Returns () the mean over frames
+    with at least 3 valid points of 1 - the Pearson correlation of pred and measured over the valid points: 0 when
+    they agree up to any positive scale and any shift, 2 when the depth order is mirrored.
     """
-    w = valid.to(pred.dtype) if weight is None else valid.to(pred.dtype) * weight
+    w = valid.to(pred.dtype)
     n = w.sum(-1, keepdim=True).clamp_min(eps)
     dp = pred - (w * pred).sum(-1, keepdim=True) / n
     dm = measured - (w * measured).sum(-1, keepdim=True) / n
@@ -105,4 +102,3 @@ def depth_term(pred: torch.Tensor, measured: torch.Tensor, valid: torch.Tensor, 
     corr = cov / (var + eps * eps).sqrt()
     used = valid.sum(-1) >= 3
     return (1.0 - corr)[used].sum() / used.sum().clamp_min(1)
-

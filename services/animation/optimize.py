@@ -68,8 +68,8 @@ class Config:
     stage's lr, then linear decay to ``min_lr``), gradient clipping at ``clip``, and the paper's reset to the best
     state when the loss exceeds ``blowup`` times the best or has not improved for ``patience`` steps."""
 
-    # the 256-px stage (and filled mask holes) took the 9-clip bench from 3.98 to 3.47 % joint error, IoU 0.941 to 0.950;
-    # weaker temporal priors (x0.1 in the first stage, x0.3 after) from 3.40 to 3.14 %, IoU 0.951 to 0.955: early
+    # the 256-px stage (and filled mask holes) took the 9-clip bench from 3.98 to 3.47 % joint error, IoU 0.941 to
+    # 0.950; weaker temporal priors (x0.1 in the first stage, x0.3 after) from 3.40 to 3.14 %, IoU 0.951 to 0.955: early
     # frames, where the motion is small and its direction out of the image plane unseen, no longer hold the later
     # ones (x0.1 only in the first stage: 3.22 %; x0.3 in all: 3.17 %)
     stages: tuple[Stage, ...] = (Stage(64, 1200, 80, 3e-2, priors=0.1), Stage(128, 2400, 60, 1e-2, priors=0.3),
@@ -198,7 +198,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
                 total = total + w.flow * terms["flow"]
             if use_depth:
                 with torch.no_grad():
-                    seen = sample_at(disparity, uv_s * (disparity.shape[-1] / scam.width))
+                    seen = sample_at(disparity, uv_s * (disparity.shape[-1] / scam.width))[:, 0]
                 terms["depth"] = losses.depth_term(1.0 / z_s.clamp_min(1e-4), seen, shown)
                 total = total + w.depth * terms["depth"]
             return total, terms

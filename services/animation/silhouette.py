@@ -75,10 +75,10 @@ class MaskTarget:
 
 
 def sample_at(maps: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
-    """maps (T, 1, H, W), uv (T, N, 2) pixels of the maps -> (T, N) bilinear values (border clamped)."""
+    """maps (T, C, H, W), uv (T, N, 2) pixels of the maps -> (T, C, N) bilinear values (border clamped)."""
     H, W = maps.shape[-2:]
     grid = torch.stack([uv[..., 0] * (2.0 / (W - 1)) - 1.0, uv[..., 1] * (2.0 / (H - 1)) - 1.0], dim=-1)
-    return F.grid_sample(maps, grid.unsqueeze(1), mode="bilinear", padding_mode="border", align_corners=True)[:, 0, 0]
+    return F.grid_sample(maps, grid.unsqueeze(1), mode="bilinear", padding_mode="border", align_corners=True)[:, :, 0]
 
 
 def signed_distance(uv: torch.Tensor, sdf: torch.Tensor) -> torch.Tensor:
@@ -87,7 +87,7 @@ def signed_distance(uv: torch.Tensor, sdf: torch.Tensor) -> torch.Tensor:
     H, W = sdf.shape[-2:]
     off = (uv[..., 0].clamp_max(0).neg() + (uv[..., 0] - (W - 1)).clamp_min(0)
            + uv[..., 1].clamp_max(0).neg() + (uv[..., 1] - (H - 1)).clamp_min(0))
-    return sample_at(sdf, uv) + off
+    return sample_at(sdf, uv)[:, 0] + off
 
 
 def sample_density(uv: torch.Tensor, target: MaskTarget, frame: int = 0) -> float:

@@ -88,7 +88,8 @@ def test_animate_with_a_user_installed_depth_model(tmp_path):
     worker: its output adds the depth term to the fit (the fixture's "disparity" is the frames' brightness)."""
     depth_dir = tmp_path / "models" / "depth"
     depth_dir.mkdir(parents=True)
-    (depth_dir / "brightness.onnx").write_bytes((REPO / "tests" / "fixtures" / "depth" / "brightness.onnx").read_bytes())
+    fixture = REPO / "tests" / "fixtures" / "depth" / "brightness.onnx"
+    (depth_dir / "brightness.onnx").write_bytes(fixture.read_bytes())
     s = Service({"PUPPETEER3D_DATA_DIR": str(tmp_path / "data"), "PUPPETEER3D_MODELS_DIR": str(tmp_path / "models")},
                 tmp_path)
     try:
