@@ -11,6 +11,7 @@ Demos: fish and crocodile (real generated videos) with camera=auto: IoU against 
 
     .venv/bin/python bench/animation.py                 # everything (several minutes on 2 cores)
     .venv/bin/python bench/animation.py --only tube Tuna --skip-demos
+    .venv/bin/python bench/animation.py --rest-start    # the same without the fit's turned starts
 """
 from __future__ import annotations
 
@@ -26,7 +27,8 @@ import torch
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from services.animation.animate import animate  # noqa: E402
+from services.animation.animate import AnimateConfig, animate  # noqa: E402
+from services.animation.optimize import Config  # noqa: E402
 from services.animation.protocol import case_from_glb, run_case, tube_case  # noqa: E402
 from services.assets.mesh_io import load_mesh  # noqa: E402
 from services.assets.rignet import read_rignet  # noqa: E402
@@ -62,20 +64,23 @@ def main() -> None:
     ap.add_argument("--skip-timing", action="store_true")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
     ap.add_argument("--oracle-depth", action="store_true", help="also fit each clip with its true disparity")
+    ap.add_argument("--rest-start", action="store_true",
+                    help="start the fit from the rest pose only (no turned starts), for comparison")
     ap.add_argument("--json", type=Path, help="write all figures here")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     keep = (lambda name: any(k in name for k in args.only)) if args.only else (lambda name: True)
+    config = AnimateConfig(optimize=Config(starts=((),))) if args.rest_start else AnimateConfig()
 
     cases = ([tube_case()] if keep("tube") else []) + [
         case_from_glb(QUATERNIUS / asset, camera=camera, background=background)
         for asset, camera, background in CASES if keep(asset)]
     results, with_depth = [], []
     for case in cases:
-        results.append(run_case(case))
+        results.append(run_case(case, config=config))
         print(_row(results[-1]), flush=True)
         if args.oracle_depth:
-            with_depth.append(run_case(case, oracle_depth=True))
+            with_depth.append(run_case(case, config=config, oracle_depth=True))
             print("  + true depth:", _row(with_depth[-1]), flush=True)
     for label, rows in (("synthetic", results), ("synthetic + true depth", with_depth)):
         if rows:
@@ -86,7 +91,8 @@ def main() -> None:
                   f"IoU={mean['iou']:.3f}  jitter={mean['jitter_ratio']:.2f}  seconds/clip={mean['seconds']:.1f}")
     timing = None
     if not args.skip_timing and keep(TIMING[0]):
-        timing = run_case(case_from_glb(QUATERNIUS / TIMING[0], camera=TIMING[1], background=TIMING[2]))
+        timing = run_case(case_from_glb(QUATERNIUS / TIMING[0], camera=TIMING[1], background=TIMING[2]),
+                          config=config)
         print("TIMING", _row(timing), "stages:", timing["timings"], flush=True)
     demos = []
     if not args.skip_demos:
@@ -95,7 +101,7 @@ def main() -> None:
             mesh = load_mesh(root / "objs" / "mesh.obj")
             rig = read_rignet(root / "objs" / "rig.txt", vertices=np.asarray(mesh.vertices), fill_unskinned=True)
             t0 = time.perf_counter()
-            _, report = animate(mesh, rig, root / "input.mp4", camera="auto")
+            _, report = animate(mesh, rig, root / "input.mp4", camera="auto", config=config)
             demos.append({"demo": name, "iou_video_masks": report["iou_mean"], "iou_min": min(report["iou"]),
                           "track_error_px": report["track_error_mean_px"], "seconds": time.perf_counter() - t0,
                           "camera": report["camera"]["preset"], "frames": report["frames"],

@@ -17,11 +17,14 @@ def charbonnier(residual: torch.Tensor, eps: float) -> torch.Tensor:
 
 
 def track_term(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, weight: torch.Tensor | None = None,
-               eps: float = 1.0) -> torch.Tensor:
+               eps: float = 1.0, *, per_frame: bool = False) -> torch.Tensor:
     """pred, target (T, N, 2) pixels; valid (T, N) bool; weight (N,) or None -> () weighted mean Charbonnier
-    distance over the valid entries."""
+    distance over the valid entries; ``per_frame``: (T,) each frame's share times T, whose mean is that value."""
     w = valid.to(pred.dtype) if weight is None else valid.to(pred.dtype) * weight
-    return (charbonnier(pred - target, eps) * w).sum() / w.sum().clamp_min(1e-6)
+    cost = charbonnier(pred - target, eps) * w
+    if per_frame:
+        return cost.sum(dim=1) * (pred.shape[0] / w.sum().clamp_min(1e-6))
+    return cost.sum() / w.sum().clamp_min(1e-6)
 
 
 def flow_term(pred: torch.Tensor, flow: torch.Tensor, visible: torch.Tensor, eps: float = 1.0) -> torch.Tensor:

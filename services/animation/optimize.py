@@ -7,6 +7,9 @@ and sums: point tracks (vertices and joint anchors), the two-way silhouette cham
 the points the current estimate shows (off by default: it did not help on the benchmark), where the user gives a
 monocular depth model the agreement of the visible samples' disparity with it, and the paper's temporal priors. The schedule follows the paper (AdamW, linear warm-up then linear decay, gradient clipping at 1,
 best-state reset) and adds coarse-to-fine stages: few samples on small masks first, then more on larger ones.
+A turn out of the image plane changes the silhouette only to second order at the rest pose, so a fit started
+there leaves a body that falls towards or away from the camera upright; the first stage therefore also runs from
+per-frame turned starts (:func:`_root_starts`) and the fit goes on from whichever start ended it lowest.
 
 Image-space terms are in pixels of a ``reference`` resolution (256 on the long side), whatever resolution each
 term is computed at, so fixed weights replace the paper's calibration at iteration 0 (which divides by the RGB
@@ -21,6 +24,7 @@ from typing import Callable
 
 import numpy as np
 import torch
+from scipy.spatial.transform import Rotation
 
 from services.animation import losses
 from services.animation.camera import Camera
@@ -86,6 +90,11 @@ class Config:
     # the depth term's: with 0.1 the far side of thin bodies seen side-on counted as seen (the Fox's correlation with
     # the true disparity was 0.4 at the true motion); 0.01 took the bench with true depth from 2.73 to 2.50 %
     depth_term_tolerance: float = 0.01
+    # where the first stage starts from (see _root_starts): the rest pose, and two sets of root turns out of the
+    # image plane. On the 9-clip bench they took the joint error from 3.14 to 2.79 %, IoU 0.955 to 0.959 (the
+    # Character falling backwards seen from the front 12.19 to 9.26 %, Koi 1.01 to 0.92, tube 0.60 to 0.50, no
+    # clip worse) for about 1.7x the optimiser's time
+    starts: tuple[tuple[float, ...], ...] = ((), (45.0, 90.0), (30.0, 60.0))
     seed: int = 0
 
 
@@ -112,8 +121,9 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
     """Fit the motion. joints (J, 3) rest positions in the camera's world frame; samples: surface samples for the
     silhouette (shuffled: stage s uses the first ``samples``); track_points: the N tracked surface points.
 
-    Returns (quaternions (T, J, 4) xyzw local, root_translation (T, 3), report). ``progress`` gets 0..100.
-    Raises :class:`Cancelled`.
+    The first stage runs from each of ``config.starts`` (see :func:`_root_starts`) and the rest continue from the
+    one that ended with the lowest loss. Returns (quaternions (T, J, 4) xyzw local, root_translation (T, 3),
+    report). ``progress`` gets 0..100. Raises :class:`Cancelled`.
     """
     torch.manual_seed(config.seed)
     T, J = obs.tracks.shape[0], len(parents)
@@ -131,37 +141,34 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
     use_depth = obs.depth is not None and w.depth > 0
     if use_depth:
         disparity = torch.as_tensor(obs.depth, dtype=torch.float32).unsqueeze(1)  # (T, 1, h, w)
+    rest = torch.zeros(T, J, 4)
+    rest[..., 3] = 1.0
 
-    q = torch.zeros(T - 1, J, 4)
-    q[..., 3] = 1.0
-    q.requires_grad_(True)
-    tr = torch.zeros(T - 1, 3, requires_grad=True)
-    curves: dict[str, list[float]] = {}
+    def full(q, tr):
+        return torch.cat([rest[:1], q / q.norm(dim=-1, keepdim=True)]), torch.cat([torch.zeros(1, 3), tr])
+
+    def image_terms(view: _View, uv_s, uv_t, pairs, per_frame: bool = False) -> dict[str, torch.Tensor]:
+        """uv_s (T, N, 2) the samples at the view's resolution, uv_t (T, M, 2) the tracked points in reference
+        pixels -> the track and silhouette terms, () or (T,) with ``per_frame``."""
+        return {"track": losses.track_term(uv_t, tracks, valid, tw, per_frame=per_frame),
+                "outside": outside_term(uv_s, view.target, view.density, per_frame=per_frame) * view.sil_scale,
+                "coverage": coverage_term(uv_s, pairs, view.radius, per_frame=per_frame) * view.sil_scale}
+
     total_iters = sum(s.iterations for s in config.stages)
     done, t0 = 0, time.perf_counter()
-    stages_report = []
 
-    def full():
-        ident = torch.zeros(1, J, 4)
-        ident[..., 3] = 1.0
-        return torch.cat([ident, q / q.norm(dim=-1, keepdim=True)]), torch.cat([torch.zeros(1, 3), tr])
-
-    for si, stage in enumerate(config.stages):
-        target = _mask_target(obs.masks, cam, stage.mask_side)
-        scam = cam.resized(*target.size)
-        sil_scale = REFERENCE / max(target.size)
-        sub = SurfacePoints(samples.rest[: stage.samples], samples.joint[: stage.samples],
-                            samples.weight[: stage.samples])
-        with torch.no_grad():  # frame 0 is the rest pose: its projection measures the samples' density
-            R0, tr0, _ = joint_transforms(jt, parents, full()[0][:1], torch.zeros(1, 3))
-            density = sample_density(scam.project(skin(sub, R0, tr0))[0][0], target)
-        radius = max(0.5, 0.75 / math.sqrt(density))
+    def fit_stage(stage: Stage, view: _View, q: torch.Tensor, tr: torch.Tensor, curves: dict[str, list[float]]
+                  ) -> float:
+        """Runs one stage on the leaves q (T-1, J, 4), tr (T-1, 3) in place; returns its best loss."""
+        nonlocal done
+        scam, target = view.camera, view.target
         if use_flow:  # which tracked points the current estimate shows at each frame (fixed for the stage)
             with torch.no_grad():
-                R, t, _ = joint_transforms(jt, parents, *full())
+                R, t, _ = joint_transforms(jt, parents, *full(q, tr))
                 uv_v, z_v = scam.project(skin(track_points, R, t))
-                uv_o, z_o = scam.project(skin(sub, R, t))
-                seen = point_visible(uv_v, z_v, uv_o, z_o, cell=1.5 / math.sqrt(density), tol=config.depth_tolerance)
+                uv_o, z_o = scam.project(skin(view.samples, R, t))
+                seen = point_visible(uv_v, z_v, uv_o, z_o, cell=1.5 / math.sqrt(view.density),
+                                     tol=config.depth_tolerance)
                 seen &= signed_distance(uv_v, target.sdf) < -0.5  # on the object in the video too
             flow_visible = seen[:-1]
 
@@ -169,26 +176,23 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
 
         def loss_fn(refresh: bool):
             nonlocal pairs, shown
-            qf, tf = full()
+            qf, tf = full(q, tr)
             R, t, _ = joint_transforms(jt, parents, qf, tf)
-            uv_s, z_s = scam.project(skin(sub, R, t))
+            uv_s, z_s = scam.project(skin(view.samples, R, t))
+            uv_t = cam.project(skin(track_points, R, t))[0] * track_scale
             if refresh or pairs is None:
-                pairs = coverage_pairs(uv_s, target, radius)
+                pairs = coverage_pairs(uv_s, target, view.radius)
                 if use_depth:  # samples the estimate shows, well inside the video's mask
                     with torch.no_grad():
-                        shown = point_visible(uv_s, z_s, uv_s, z_s, cell=1.5 / math.sqrt(density),
+                        shown = point_visible(uv_s, z_s, uv_s, z_s, cell=1.5 / math.sqrt(view.density),
                                               tol=config.depth_term_tolerance)
                         shown &= signed_distance(uv_s, target.sdf) < -1.5
-            uv_t, _ = cam.project(skin(track_points, R, t))
-            uv_t = uv_t * track_scale
-            terms = {
-                "track": losses.track_term(uv_t, tracks, valid, tw),
-                "outside": outside_term(uv_s, target, density) * sil_scale,
-                "coverage": coverage_term(uv_s, pairs, radius) * sil_scale,
+            terms = image_terms(view, uv_s, uv_t, pairs)
+            terms.update({
                 "rotation": losses.rotation_smoothness(qf[:, 1:]) + 10.0 * losses.rotation_acceleration(qf[:, 1:]),
                 "coherence": losses.coherence(qf, parents),
                 "root": losses.translation_smoothness(tf) + losses.rotation_smoothness(qf[:, 0]),
-            }
+            })
             total = (w.track * terms["track"] + w.outside * terms["outside"] + w.coverage * terms["coverage"]
                      + stage.priors * (w.smooth * terms["rotation"] + w.coherence * terms["coherence"]
                                        + w.root * terms["root"]))
@@ -247,13 +251,98 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
         with torch.no_grad():
             q.copy_(best_state[0])
             tr.copy_(best_state[1])
-        stages_report.append({"mask_side": stage.mask_side, "samples": sub.count, "iterations": stage.iterations,
-                              "best_loss": best})
+        return best
+
+    first = config.stages[0]
+    view = _view(jt, parents, rest[:1], samples, obs, first)
+
+    def score(quats: torch.Tensor) -> torch.Tensor:  # (T, J, 4) -> (T,) the image terms of each frame
+        R, t, _ = joint_transforms(jt, parents, quats, torch.zeros(T, 3))
+        uv_s = view.camera.project(skin(view.samples, R, t))[0]
+        uv_t = cam.project(skin(track_points, R, t))[0] * track_scale
+        terms = image_terms(view, uv_s, uv_t, coverage_pairs(uv_s, view.target, view.radius), per_frame=True)
+        return w.track * terms["track"] + w.outside * terms["outside"] + w.coverage * terms["coverage"]
+
     with torch.no_grad():
-        qf, tf = full()
+        starts = []
+        for angles in config.starts or ((),):
+            s = _root_starts(angles, rest, cam.rotation, score)
+            if not any(torch.equal(s, other) for other in starts):
+                starts.append(s)
+    total_iters += (len(starts) - 1) * first.iterations
+    runs = []
+    for s in starts:
+        q = s[1:].clone().requires_grad_(True)
+        tr = torch.zeros(T - 1, 3, requires_grad=True)
+        curves: dict[str, list[float]] = {}
+        runs.append((fit_stage(first, view, q, tr, curves), q, tr, curves))
+    chosen = min(range(len(runs)), key=lambda i: runs[i][0])
+    best, q, tr, curves = runs[chosen]
+    stages_report = [{"mask_side": first.mask_side, "samples": view.samples.count,
+                      "iterations": first.iterations, "best_loss": best,
+                      "start_losses": [r[0] for r in runs], "start": chosen}]
+    for stage in config.stages[1:]:
+        view = _view(jt, parents, rest[:1], samples, obs, stage)
+        best = fit_stage(stage, view, q, tr, curves)
+        stages_report.append({"mask_side": stage.mask_side, "samples": view.samples.count,
+                              "iterations": stage.iterations, "best_loss": best})
+    with torch.no_grad():
+        qf, tf = full(q, tr)
     report = {"seconds": time.perf_counter() - t0, "iterations": total_iters, "stages": stages_report,
               "curves": curves}
     return qf.numpy(), tf.numpy(), report
+
+
+@dataclass
+class _View:
+    """One stage's view of the masks: the camera at the masks' ``target`` resolution, the ``samples`` it uses,
+    their density on the rest pose (per square pixel), the coverage radius, and pixels to reference pixels."""
+
+    camera: Camera
+    target: MaskTarget
+    samples: SurfacePoints
+    density: float
+    radius: float
+    sil_scale: float
+
+
+def _view(jt: torch.Tensor, parents: list[int], rest: torch.Tensor, samples: SurfacePoints, obs: Observations,
+          stage: Stage) -> _View:
+    """rest (1, J, 4) identity quaternions: frame 0's projection measures the samples' density."""
+    target = _mask_target(obs.masks, obs.camera, stage.mask_side)
+    scam = obs.camera.resized(*target.size)
+    sub = SurfacePoints(samples.rest[: stage.samples], samples.joint[: stage.samples],
+                        samples.weight[: stage.samples])
+    with torch.no_grad():
+        R0, t0, _ = joint_transforms(jt, parents, rest, torch.zeros(1, 3))
+        density = sample_density(scam.project(skin(sub, R0, t0))[0][0], target)
+    return _View(scam, target, sub, density, max(0.5, 0.75 / math.sqrt(density)), REFERENCE / max(target.size))
+
+
+def _root_starts(angles: tuple[float, ...], rest: torch.Tensor, rotation: np.ndarray,
+                 score: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
+    """A start for the fit: for every frame, the rest pose turned about the root joint by the candidate that
+    ``score`` rates best on that frame. Candidates: no turn, and each of +-``angles`` degrees about the camera's
+    horizontal and vertical axes (rows 0 and 1 of the world-to-camera ``rotation`` (3, 3)), the turns out of the
+    image plane that the silhouette alone cannot start (its gradient vanishes at the rest pose).
+
+    rest (T, J, 4) identity quaternions; score maps poses (T, J, 4) to per-frame costs (T,). Returns (T, J, 4);
+    frame 0 stays at rest.
+    """
+    turns = [np.array([0.0, 0.0, 0.0, 1.0])] + [
+        Rotation.from_rotvec(math.radians(sign * a) * rotation[axis]).as_quat()
+        for axis in (0, 1) for a in angles for sign in (1.0, -1.0)]
+    turns = torch.as_tensor(np.stack(turns), dtype=torch.float32)
+    costs = []
+    for turn in turns:
+        quats = rest.clone()
+        quats[:, 0] = turn
+        costs.append(score(quats))
+    pick = torch.stack(costs).argmin(0)
+    pick[0] = 0
+    out = rest.clone()
+    out[:, 0] = turns[pick]
+    return out
 
 
 def _mask_target(masks: np.ndarray, cam: Camera, side: int) -> MaskTarget:

@@ -97,9 +97,10 @@ def sample_density(uv: torch.Tensor, target: MaskTarget, frame: int = 0) -> floa
 
 
 def outside_term(uv: torch.Tensor, target: MaskTarget, density: float, tau: float = 0.5,
-                 far: float = 0.1) -> torch.Tensor:
+                 far: float = 0.1, *, per_frame: bool = False) -> torch.Tensor:
     """uv (T, N, 2) pixels at the target's resolution -> () mean over frames of the area the samples cover
-    outside the mask per unit of mask perimeter, in pixels, like the coverage term.
+    outside the mask per unit of mask perimeter, in pixels, like the coverage term; ``per_frame``: the (T,)
+    values it is the mean of.
 
     Each sample stands for 1 / ``density`` square pixels and counts fully once ``tau`` pixels outside (a linear
     ramp before, for the gradient), plus ``far`` times its distance outside so that far-off parts are pulled in.
@@ -108,7 +109,8 @@ def outside_term(uv: torch.Tensor, target: MaskTarget, density: float, tau: floa
     """
     d = signed_distance(uv, target.sdf).clamp_min(0)
     per_sample = (d / tau).clamp_max(1.0) + far * d
-    return (per_sample.sum(dim=1) / (density * target.edge_length)).mean()
+    frames = per_sample.sum(dim=1) / (density * target.edge_length)
+    return frames if per_frame else frames.mean()
 
 
 @dataclass
@@ -144,8 +146,11 @@ def coverage_pairs(uv: torch.Tensor, target: MaskTarget, radius: float) -> Cover
                          torch.as_tensor(np.concatenate(nearest)), count)
 
 
-def coverage_term(uv: torch.Tensor, pairs: CoveragePairs, radius: float) -> torch.Tensor:
+def coverage_term(uv: torch.Tensor, pairs: CoveragePairs, radius: float, *, per_frame: bool = False) -> torch.Tensor:
     """uv (T, N, 2) pixels at the target's resolution -> () mean over the edge pixels of the distance to their
-    assigned sample beyond ``radius`` pixels (0 for covered pixels)."""
-    gap = (pairs.pixel - uv[pairs.frame, pairs.sample]).norm(dim=-1)
-    return (gap - radius).clamp_min(0).sum() / pairs.count
+    assigned sample beyond ``radius`` pixels (0 for covered pixels); ``per_frame``: (T,) each frame's share
+    times T, whose mean is that value."""
+    gap = ((pairs.pixel - uv[pairs.frame, pairs.sample]).norm(dim=-1) - radius).clamp_min(0)
+    if not per_frame:
+        return gap.sum() / pairs.count
+    return uv.new_zeros(uv.shape[0]).index_add(0, pairs.frame, gap) * (uv.shape[0] / pairs.count)

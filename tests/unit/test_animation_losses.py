@@ -37,6 +37,28 @@ def test_silhouette_terms_measure_offsets_in_pixels():
         assert 0.7 * (d - radius) / 2 < cov < 1.3 * (d - radius) / 2
 
 
+def test_per_frame_terms_tell_frames_apart_and_average_to_the_term():
+    """What the optimiser's per-frame starts compare: frame 1 shifted 2 px costs more than frame 0 in place, and
+    the per-frame values average to the term the fit minimises."""
+    _, uv = _square_case(0.0)
+    masks = np.zeros((2, 512, 512), bool)
+    masks[:, 160:320, 160:320] = True
+    target = MaskTarget.from_masks(masks, 128, 128)
+    uv = torch.cat([uv, uv + 2.0])
+    density = sample_density(uv[0], target)
+    radius = 0.75 / math.sqrt(density)
+    pairs = coverage_pairs(uv, target, radius)
+    for term, args in ((outside_term, (uv, target, density)), (coverage_term, (uv, pairs, radius))):
+        frames = term(*args, per_frame=True)
+        assert frames.shape == (2,) and frames[1] > frames[0] + 0.3
+        assert torch.isclose(frames.mean(), term(*args))
+    tracks = torch.zeros(2, 3, 2)
+    valid = torch.tensor([[True, True, False], [True, False, False]])
+    pred = tracks + torch.tensor([[[1.0, 0.0]], [[3.0, 0.0]]])
+    frames = losses.track_term(pred, tracks, valid, per_frame=True)
+    assert frames[1] > frames[0] and torch.isclose(frames.mean(), losses.track_term(pred, tracks, valid))
+
+
 def test_silhouette_gradients_pull_samples_back():
     target, uv = _square_case(3.0)
     density = sample_density(_square_case(0.0)[1][0], target)

@@ -8,13 +8,14 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
+import trimesh
 
-from services.animation import raster
+from services.animation import raster, synthetic
 from services.animation.animate import AnimateConfig, Cancelled, animate
 from services.animation.camera import from_preset
 from services.animation.camera_fit import choose_preset, refine, silhouette_iou
 from services.animation.optimize import Config, Stage, Weights
-from services.animation.protocol import evaluate_folder, render_case, run_case, tube_case
+from services.animation.protocol import Case, evaluate_folder, render_case, run_case, tube_case
 from services.animation.api import animate as service_animate
 from services.animation.video import read_clip, write_video
 
@@ -39,6 +40,20 @@ def test_recovers_a_known_motion(background, flow):
     assert r["joint_error_pct"] < 3.5  # measured 2.3 (white) and 2.0 (noise) % of the bbox diagonal
     assert r["iou"] > 0.94 and r["iou_min"] > 0.9  # measured 0.965 / 0.958 means
     assert r["jitter_ratio"] < 3.0
+
+
+def test_turned_starts_recover_a_turn_out_of_the_image_plane():
+    """The tube swinging 80 degrees towards and away from a front camera: from the rest pose alone the fit keeps it
+    in the image plane; the first stage's turned starts find the turn."""
+    V, F, rig = synthetic.tube()
+    motion = synthetic.wave_motion(rig, 60, 30.0, bend=0.3, out_of_plane=0.1, root_turn=1.4)
+    case = Case("turn", trimesh.Trimesh(V, F, process=False), rig, motion, "front", "white", "raster")
+    errors = {}
+    for starts in (((),), Config().starts):
+        config = replace(SMALL, optimize=replace(SMALL.optimize, starts=starts))
+        errors[len(starts)] = run_case(case, size=256, config=config)["joint_error_pct"]
+    assert errors[1] > 15.0  # measured 27.4 % of the bbox diagonal from the rest pose alone
+    assert errors[3] < 6.0  # and 3.9 % with the turned starts
 
 
 def test_progress_and_cancellation(tmp_path):
