@@ -93,7 +93,7 @@ class Config:
     # where the first stage starts from (see _root_starts): the rest pose, and two sets of root turns out of the
     # image plane. On the 9-clip bench they took the joint error from 3.14 to 2.79 %, IoU 0.955 to 0.959 (the
     # Character falling backwards seen from the front 12.19 to 9.26 %, Koi 1.01 to 0.92, tube 0.60 to 0.50, no
-    # clip worse) for about 1.7x the optimiser's time
+    # clip worse) for a median 1.6x the optimiser's time (1.1x where the turned starts pick no turn and are skipped)
     starts: tuple[tuple[float, ...], ...] = ((), (45.0, 90.0), (30.0, 60.0))
     seed: int = 0
 
@@ -154,6 +154,10 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
                 "outside": outside_term(uv_s, view.target, view.density, per_frame=per_frame) * view.sil_scale,
                 "coverage": coverage_term(uv_s, pairs, view.radius, per_frame=per_frame) * view.sil_scale}
 
+    def image_cost(terms: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The weighted sum of :func:`image_terms`' terms."""
+        return w.track * terms["track"] + w.outside * terms["outside"] + w.coverage * terms["coverage"]
+
     total_iters = sum(s.iterations for s in config.stages)
     done, t0 = 0, time.perf_counter()
 
@@ -193,7 +197,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
                 "coherence": losses.coherence(qf, parents),
                 "root": losses.translation_smoothness(tf) + losses.rotation_smoothness(qf[:, 0]),
             })
-            total = (w.track * terms["track"] + w.outside * terms["outside"] + w.coverage * terms["coverage"]
+            total = (image_cost(terms)
                      + stage.priors * (w.smooth * terms["rotation"] + w.coherence * terms["coherence"]
                                        + w.root * terms["root"]))
             if use_flow:
@@ -260,8 +264,8 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
         R, t, _ = joint_transforms(jt, parents, quats, torch.zeros(T, 3))
         uv_s = view.camera.project(skin(view.samples, R, t))[0]
         uv_t = cam.project(skin(track_points, R, t))[0] * track_scale
-        terms = image_terms(view, uv_s, uv_t, coverage_pairs(uv_s, view.target, view.radius), per_frame=True)
-        return w.track * terms["track"] + w.outside * terms["outside"] + w.coverage * terms["coverage"]
+        return image_cost(image_terms(view, uv_s, uv_t, coverage_pairs(uv_s, view.target, view.radius),
+                                      per_frame=True))
 
     with torch.no_grad():
         starts = []
