@@ -75,9 +75,11 @@ class Config:
     # the 256-px stage (and filled mask holes) took the 9-clip bench from 3.98 to 3.47 % joint error, IoU 0.941 to
     # 0.950; weaker temporal priors (x0.1 in the first stage, x0.3 after) from 3.40 to 3.14 %, IoU 0.951 to 0.955: early
     # frames, where the motion is small and its direction out of the image plane unseen, no longer hold the later
-    # ones (x0.1 only in the first stage: 3.22 %; x0.3 in all: 3.17 %)
-    stages: tuple[Stage, ...] = (Stage(64, 1200, 80, 3e-2, priors=0.1), Stage(128, 2400, 60, 1e-2, priors=0.3),
-                                 Stage(256, 4800, 60, 5e-3, priors=0.3))
+    # ones (x0.1 only in the first stage: 3.22 %; x0.3 in all: 3.17 %). Iterations 60/100/100 instead of 80/60/60
+    # (the first stage runs once per start): 2.79 to 2.66 %, IoU 0.959 to 0.961 (80/100/100: 2.64 %; 80/60/120: 2.66 %;
+    # 80/140/140: worse, the tube 0.50 to 0.71 and the Shark 1.34 to 1.57)
+    stages: tuple[Stage, ...] = (Stage(64, 1200, 60, 3e-2, priors=0.1), Stage(128, 2400, 100, 1e-2, priors=0.3),
+                                 Stage(256, 4800, 100, 5e-3, priors=0.3))
     weights: Weights = field(default_factory=Weights)
     warmup: int = 10
     min_lr: float = 1e-5
