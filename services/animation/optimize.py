@@ -270,11 +270,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
                                       per_frame=True))
 
     with torch.no_grad():
-        starts = []
-        for angles in config.starts or ((),):
-            s = _root_starts(angles, rest, cam.rotation, score)
-            if not any(torch.equal(s, other) for other in starts):
-                starts.append(s)
+        starts = _root_starts(config.starts or ((),), rest, cam.rotation, score)
     total_iters += (len(starts) - 1) * first.iterations
     runs = []
     for s in starts:
@@ -325,30 +321,44 @@ def _view(jt: torch.Tensor, parents: list[int], rest: torch.Tensor, samples: Sur
     return _View(scam, target, sub, density, max(0.5, 0.75 / math.sqrt(density)), REFERENCE / max(target.size))
 
 
-def _root_starts(angles: tuple[float, ...], rest: torch.Tensor, rotation: np.ndarray,
-                 score: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
-    """A start for the fit: for every frame, the rest pose turned about the root joint by the candidate that
-    ``score`` rates best on that frame. Candidates: no turn, and each of +-``angles`` degrees about the camera's
-    horizontal and vertical axes (rows 0 and 1 of the world-to-camera ``rotation`` (3, 3)), the turns out of the
-    image plane that the silhouette alone cannot start (its gradient vanishes at the rest pose).
+def _root_starts(angle_sets: tuple[tuple[float, ...], ...], rest: torch.Tensor, rotation: np.ndarray,
+                 score: Callable[[torch.Tensor], torch.Tensor]) -> list[torch.Tensor]:
+    """Starts for the fit, one per set of ``angle_sets`` (duplicates dropped): for every frame, the rest pose
+    turned about the root joint by the candidate of the set that ``score`` rates best on that frame. A set's
+    candidates: no turn, and each of +-its angles in degrees about the camera's horizontal and vertical axes
+    (rows 0 and 1 of the world-to-camera ``rotation`` (3, 3)), the turns out of the image plane that the
+    silhouette alone cannot start (its gradient vanishes at the rest pose). Each distinct turn is scored once;
+    a set with no angles is the rest pose, unscored.
 
-    rest (T, J, 4) identity quaternions; score maps poses (T, J, 4) to per-frame costs (T,). Returns (T, J, 4);
-    frame 0 stays at rest.
+    rest (T, J, 4) identity quaternions; score maps poses (T, J, 4) to per-frame costs (T,). Returns a list of
+    (T, J, 4); frame 0 stays at rest.
     """
-    turns = [np.array([0.0, 0.0, 0.0, 1.0])] + [
-        Rotation.from_rotvec(math.radians(sign * a) * rotation[axis]).as_quat()
-        for axis in (0, 1) for a in angles for sign in (1.0, -1.0)]
-    turns = torch.as_tensor(np.stack(turns), dtype=torch.float32)
-    costs = []
-    for turn in turns:
-        quats = rest.clone()
-        quats[:, 0] = turn
-        costs.append(score(quats))
-    pick = torch.stack(costs).argmin(0)
-    pick[0] = 0
-    out = rest.clone()
-    out[:, 0] = turns[pick]
-    return out
+    costs: dict[tuple[int, float], torch.Tensor] = {}  # (axis, signed degrees) -> (T,)
+
+    def turn(axis: int, degrees: float) -> torch.Tensor:
+        return torch.as_tensor(Rotation.from_rotvec(math.radians(degrees) * rotation[axis]).as_quat(),
+                               dtype=torch.float32)
+
+    def cost(key: tuple[int, float]) -> torch.Tensor:
+        if key not in costs:
+            quats = rest.clone()
+            if key[1] != 0.0:
+                quats[:, 0] = turn(*key)
+            costs[key] = score(quats)
+        return costs[key]
+
+    starts: list[torch.Tensor] = []
+    for angles in angle_sets:
+        out = rest.clone()
+        if angles:
+            keys = [(0, 0.0)] + [(axis, sign * a) for axis in (0, 1) for a in angles for sign in (1.0, -1.0)]
+            pick = torch.stack([cost(k) for k in keys]).argmin(0)
+            pick[0] = 0
+            for i, key in enumerate(keys[1:], start=1):
+                out[pick == i, 0] = turn(*key)
+        if not any(torch.equal(out, other) for other in starts):
+            starts.append(out)
+    return starts
 
 
 def _mask_target(masks: np.ndarray, cam: Camera, side: int) -> MaskTarget:
