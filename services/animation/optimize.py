@@ -5,11 +5,15 @@ the root rotation, about the root joint) and the root translation (T-1, 3). Ever
 once (FK from :mod:`services.rig.kinematics`, top-k skinning of surface samples from :mod:`.deform`), projects them
 and sums: point tracks (vertices and joint anchors), the two-way silhouette chamfer, optionally optical flow at
 the points the current estimate shows (off by default: it did not help on the benchmark), where the user gives a
-monocular depth model the agreement of the visible samples' disparity with it, and the paper's temporal priors. The schedule follows the paper (AdamW, linear warm-up then linear decay, gradient clipping at 1,
-best-state reset) and adds coarse-to-fine stages: few samples on small masks first, then more on larger ones.
+monocular depth model the agreement of the visible samples' disparity with it, and the paper's temporal priors.
+The schedule follows the paper (AdamW, linear warm-up then linear decay, gradient clipping at 1, best-state reset)
+and adds coarse-to-fine stages: few samples on small masks first, then more on larger ones.
 A turn out of the image plane changes the silhouette only to second order at the rest pose, so a fit started
 there leaves a body that falls towards or away from the camera upright; the first stage therefore also runs from
-per-frame turned starts (:func:`_root_starts`) and the fit goes on from whichever start ended it lowest.
+per-frame turned starts (:func:`_root_starts`). Each start's fit can be right on some frames and wrong on others,
+so the first stage then runs once more from a start stitched from them frame by frame (:func:`_viterbi` over each
+frame's image terms and the priors between consecutive frames), and the fit goes on from whichever of these ended
+the stage lowest.
 
 Image-space terms are in pixels of a ``reference`` resolution (256 on the long side), whatever resolution each
 term is computed at, so fixed weights replace the paper's calibration at iteration 0 (which divides by the RGB
@@ -19,7 +23,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -97,6 +101,13 @@ class Config:
     # Character falling backwards seen from the front 12.19 to 9.26 %, Koi 1.01 to 0.92, tube 0.60 to 0.50, no
     # clip worse) for a median 1.6x the optimiser's time (1.1x where the turned starts pick no turn and are skipped)
     starts: tuple[tuple[float, ...], ...] = ((), (45.0, 90.0), (30.0, 60.0))
+    # iterations of the first stage from the start stitched frame by frame from the starts' fits (0: none). On the
+    # 9-clip bench, against the same code without it on the same machine: 2.65 to 2.45 % joint error (Enemy_Flying
+    # 6.23 to 4.38, Koi 0.88 to 0.56, Horse 2.00 to 1.86; Character 8.25 to 8.72, Shark 1.35 to 1.43, Tuna 0.80 to
+    # 0.85), IoU 0.961 to 0.963, jitter 1.36 to 1.33, 1.16x the optimiser's time where it runs. Each frame's best fit
+    # without the priors between frames: 2.43 %, jitter 1.45; priors x10 in the stitch: 2.60 %; a fourth start set
+    # (20, 40 degrees): 2.49 %; 30 iterations at a third of the lr: 2.50 %
+    stitch: int = 60
     seed: int = 0
 
 
@@ -160,6 +171,24 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
         """The weighted sum of :func:`image_terms`' terms."""
         return w.track * terms["track"] + w.outside * terms["outside"] + w.coverage * terms["coverage"]
 
+    def prior_terms(qf: torch.Tensor, tf: torch.Tensor) -> dict[str, torch.Tensor]:
+        """qf (T, J, 4), tf (T, 3) -> the paper's temporal priors."""
+        return {"rotation": losses.rotation_smoothness(qf[:, 1:]) + 10.0 * losses.rotation_acceleration(qf[:, 1:]),
+                "coherence": losses.coherence(qf, parents),
+                "root": losses.translation_smoothness(tf) + losses.rotation_smoothness(qf[:, 0])}
+
+    def prior_cost(terms: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The weighted sum of :func:`prior_terms`' terms."""
+        return w.smooth * terms["rotation"] + w.coherence * terms["coherence"] + w.root * terms["root"]
+
+    def transitions(fits: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+        """S fits (quaternions (T, J, 4), translation (T, 3)) -> (S, S, T-1): the priors' cost of frame t of fit
+        a followed by frame t+1 of fit b, as a two-frame clip (no acceleration term)."""
+        pair_cost = torch.func.vmap(lambda qf, tf: prior_cost(prior_terms(qf, tf)))
+        return torch.stack([torch.stack([pair_cost(torch.stack([qa[:-1], qb[1:]], 1),
+                                                   torch.stack([ta[:-1], tb[1:]], 1))
+                                         for qb, tb in fits]) for qa, ta in fits])
+
     total_iters = sum(s.iterations for s in config.stages)
     done, t0 = 0, time.perf_counter()
 
@@ -194,14 +223,8 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
                                               tol=config.depth_term_tolerance)
                         shown &= signed_distance(uv_s, target.sdf) < -1.5
             terms = image_terms(view, uv_s, uv_t, pairs)
-            terms.update({
-                "rotation": losses.rotation_smoothness(qf[:, 1:]) + 10.0 * losses.rotation_acceleration(qf[:, 1:]),
-                "coherence": losses.coherence(qf, parents),
-                "root": losses.translation_smoothness(tf) + losses.rotation_smoothness(qf[:, 0]),
-            })
-            total = (image_cost(terms)
-                     + stage.priors * (w.smooth * terms["rotation"] + w.coherence * terms["coherence"]
-                                       + w.root * terms["root"]))
+            terms.update(prior_terms(qf, tf))
+            total = image_cost(terms) + stage.priors * prior_cost(terms)
             if use_flow:
                 terms["flow"] = losses.flow_term(uv_t * (flow_scale / track_scale), flow, flow_visible) \
                     * (REFERENCE / max(flow.shape[-2:]))
@@ -262,8 +285,9 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
     first = config.stages[0]
     view = _view(jt, parents, rest[:1], samples, obs, first)
 
-    def score(quats: torch.Tensor) -> torch.Tensor:  # (T, J, 4) -> (T,) the image terms of each frame
-        R, t, _ = joint_transforms(jt, parents, quats, torch.zeros(T, 3))
+    def score(quats: torch.Tensor, translation: torch.Tensor | None = None) -> torch.Tensor:
+        """quats (T, J, 4), translation (T, 3) or None (zero) -> (T,) each frame's weighted image terms."""
+        R, t, _ = joint_transforms(jt, parents, quats, torch.zeros(T, 3) if translation is None else translation)
         uv_s = view.camera.project(skin(view.samples, R, t))[0]
         uv_t = cam.project(skin(track_points, R, t))[0] * track_scale
         return image_cost(image_terms(view, uv_s, uv_t, coverage_pairs(uv_s, view.target, view.radius),
@@ -271,7 +295,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
 
     with torch.no_grad():
         starts = _root_starts(config.starts or ((),), rest, cam.rotation, score)
-    total_iters += (len(starts) - 1) * first.iterations
+    total_iters += (len(starts) - 1) * first.iterations + (config.stitch if len(starts) > 1 else 0)
     runs = []
     for s in starts:
         q = s[1:].clone().requires_grad_(True)
@@ -279,10 +303,30 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
         curves: dict[str, list[float]] = {}
         runs.append((fit_stage(first, view, q, tr, curves), q, tr, curves))
     chosen = min(range(len(runs)), key=lambda i: runs[i][0])
+    stitched = None
+    if config.stitch and len(runs) > 1:
+        with torch.no_grad():
+            fits = [full(r[1], r[2]) for r in runs]
+            path = _viterbi(torch.stack([score(*f) for f in fits]) / T,
+                            first.priors * transitions(fits) / (T - 1))[1:]
+        if len(set(path.tolist())) > 1:
+            frames = torch.arange(T - 1)
+            q = torch.stack([r[1].detach() for r in runs])[path, frames].requires_grad_(True)
+            tr = torch.stack([r[2].detach() for r in runs])[path, frames].requires_grad_(True)
+            curves = {}
+            loss = fit_stage(replace(first, iterations=config.stitch), view, q, tr, curves)
+            stitched = {"best_loss": loss, "frames_from_start": [0] + path.tolist()}
+            if loss < runs[chosen][0]:
+                runs.append((loss, q, tr, curves))
+                chosen = len(runs) - 1
+        else:
+            done += config.stitch
     best, q, tr, curves = runs[chosen]
     stages_report = [{"mask_side": first.mask_side, "samples": view.samples.count,
                       "iterations": first.iterations, "best_loss": best,
-                      "start_losses": [r[0] for r in runs], "start": chosen}]
+                      "start_losses": [r[0] for r in runs[:len(starts)]],
+                      "start": chosen if chosen < len(starts) else "stitched",
+                      "stitched": stitched}]
     for stage in config.stages[1:]:
         view = _view(jt, parents, rest[:1], samples, obs, stage)
         best = fit_stage(stage, view, q, tr, curves)
@@ -359,6 +403,20 @@ def _root_starts(angle_sets: tuple[tuple[float, ...], ...], rest: torch.Tensor, 
         if not any(torch.equal(out, other) for other in starts):
             starts.append(out)
     return starts
+
+
+def _viterbi(unary: torch.Tensor, pair: torch.Tensor) -> torch.Tensor:
+    """The sequence of states of least total cost. unary (S, T) the cost of state s at frame t; pair (S, S, T-1)
+    the cost of state a at frame t followed by state b at frame t+1. Returns (T,) long, the state of each frame."""
+    total, back = unary[:, 0], []
+    for t in range(1, unary.shape[1]):
+        total, arg = (total[:, None] + pair[:, :, t - 1]).min(0)
+        total = total + unary[:, t]
+        back.append(arg)
+    path = [int(total.argmin())]
+    for arg in reversed(back):
+        path.append(int(arg[path[-1]]))
+    return torch.as_tensor(path[::-1])
 
 
 def _mask_target(masks: np.ndarray, cam: Camera, side: int) -> MaskTarget:

@@ -1,6 +1,7 @@
-"""The silhouette chamfer and the temporal priors of the motion optimiser."""
+"""The silhouette chamfer and the temporal priors of the motion optimiser, and how it stitches its starts."""
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -8,6 +9,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from services.animation import losses
+from services.animation.optimize import _viterbi
 from services.animation.silhouette import MaskTarget, coverage_pairs, coverage_term, outside_term, sample_density
 
 
@@ -87,3 +89,22 @@ def test_temporal_priors():
     x = torch.as_tensor(rng.normal(size=(3, 2)), dtype=torch.float32)
     assert float(losses.charbonnier(torch.zeros(3, 2), 1.0).abs().max()) == 0.0
     assert torch.all(losses.charbonnier(x, 1.0) <= x.norm(dim=-1))
+
+
+def test_stitching_finds_the_cheapest_sequence_of_starts():
+    """Each frame comes from the start that fits it best unless switching between starts costs more."""
+    unary = torch.tensor([[0.0, 0.0, 0.0, 1.0, 1.0, 0.0],
+                          [1.0, 1.0, 0.6, 0.0, 0.0, 0.3]])
+    free = torch.zeros(2, 2, 5)
+    assert _viterbi(unary, free).tolist() == [0, 0, 0, 1, 1, 0]
+    switch = 0.5 * (1 - torch.eye(2))[:, :, None].expand(2, 2, 5)
+    assert _viterbi(unary, switch).tolist() == [0, 0, 0, 1, 1, 1]  # the last frame's 0.3 does not pay a switch
+    g = torch.Generator().manual_seed(0)
+    unary, pair = torch.rand(3, 6, generator=g), torch.rand(3, 3, 5, generator=g)
+
+    def cost(path):
+        return sum(float(unary[s, t]) for t, s in enumerate(path)) + sum(
+            float(pair[a, b, t]) for t, (a, b) in enumerate(zip(path, path[1:])))
+
+    best = min(itertools.product(range(3), repeat=6), key=cost)
+    assert _viterbi(unary, pair).tolist() == list(best)

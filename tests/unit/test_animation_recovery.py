@@ -52,8 +52,8 @@ def test_turned_starts_recover_a_turn_out_of_the_image_plane():
     for starts in (((),), Config().starts):
         config = replace(SMALL, optimize=replace(SMALL.optimize, starts=starts))
         errors[len(starts)] = run_case(case, size=256, config=config)["joint_error_pct"]
-    assert errors[1] > 15.0  # measured 27.4 % of the bbox diagonal from the rest pose alone
-    assert errors[3] < 6.0  # and 3.9 % with the turned starts
+    assert errors[1] > 15.0  # measured 27.8 % of the bbox diagonal from the rest pose alone
+    assert errors[3] < 6.0  # and 4.2 % with the turned starts (4.0 without the start stitched from their fits)
 
 
 def test_progress_and_cancellation(tmp_path):
