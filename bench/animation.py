@@ -12,6 +12,7 @@ Demos: fish and crocodile (real generated videos) with camera=auto: IoU against 
     .venv/bin/python bench/animation.py                 # everything (several minutes on 2 cores)
     .venv/bin/python bench/animation.py --only tube Tuna --skip-demos
     .venv/bin/python bench/animation.py --rest-start    # the same without the fit's turned starts
+    .venv/bin/python bench/animation.py --seeds 0 1 --skip-demos --skip-timing  # compare changes over seeds
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -66,6 +68,8 @@ def main() -> None:
     ap.add_argument("--oracle-depth", action="store_true", help="also fit each clip with its true disparity")
     ap.add_argument("--rest-start", action="store_true",
                     help="start the fit from the rest pose only (no turned starts), for comparison")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0],
+                    help="fit every clip once per seed (surface samples, torch); summaries per seed and over all")
     ap.add_argument("--json", type=Path, help="write all figures here")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -76,19 +80,24 @@ def main() -> None:
         case_from_glb(QUATERNIUS / asset, camera=camera, background=background)
         for asset, camera, background in CASES if keep(asset)]
     results, with_depth = [], []
-    for case in cases:
-        results.append(run_case(case, config=config))
-        print(_row(results[-1]), flush=True)
-        if args.oracle_depth:
-            with_depth.append(run_case(case, config=config, oracle_depth=True))
-            print("  + true depth:", _row(with_depth[-1]), flush=True)
+    for seed in args.seeds:  # the fit is chaotic: one seed's figures move by tenths of a percent on a small change
+        seeded = replace(config, optimize=replace(config.optimize, seed=seed))
+        for case in cases:
+            results.append({"seed": seed, **run_case(case, config=seeded)})
+            print(f"seed {seed}", _row(results[-1]), flush=True)
+            if args.oracle_depth:
+                with_depth.append({"seed": seed, **run_case(case, config=seeded, oracle_depth=True)})
+                print("  + true depth:", _row(with_depth[-1]), flush=True)
+    keys = ("joint_error_pct", "depth_error_pct", "iou", "jitter_ratio", "seconds")
     for label, rows in (("synthetic", results), ("synthetic + true depth", with_depth)):
-        if rows:
-            mean = {k: np.mean([r[k] for r in rows])
-                    for k in ("joint_error_pct", "depth_error_pct", "iou", "jitter_ratio", "seconds")}
-            print(f"SUMMARY {label} ({len(rows)} clips): joint_err={mean['joint_error_pct']:.2f}% "
-                  f"(depth {mean['depth_error_pct']:.2f}%)  "
-                  f"IoU={mean['iou']:.3f}  jitter={mean['jitter_ratio']:.2f}  seconds/clip={mean['seconds']:.1f}")
+        groups = [(f"seed {seed}", [r for r in rows if r["seed"] == seed]) for seed in args.seeds]
+        for name, group in groups + ([("all seeds", rows)] if len(args.seeds) > 1 else []):
+            if group:
+                mean = {k: np.mean([r[k] for r in group]) for k in keys}
+                print(f"SUMMARY {label} ({len(group)} clips, {name}): "
+                      f"joint_err={mean['joint_error_pct']:.2f}% (depth {mean['depth_error_pct']:.2f}%)  "
+                      f"IoU={mean['iou']:.3f}  jitter={mean['jitter_ratio']:.2f}  seconds/clip={mean['seconds']:.1f}")
+    config = replace(config, optimize=replace(config.optimize, seed=args.seeds[0]))  # for the timing and demos
     timing = None
     if not args.skip_timing and keep(TIMING[0]):
         timing = run_case(case_from_glb(QUATERNIUS / TIMING[0], camera=TIMING[1], background=TIMING[2]),

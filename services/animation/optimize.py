@@ -104,7 +104,8 @@ class Config:
     # iterations of the first stage from the start stitched frame by frame from the starts' fits (0: none). On the
     # 9-clip bench, against the same code without it on the same machine: 2.65 to 2.45 % joint error (Enemy_Flying
     # 6.23 to 4.38, Koi 0.88 to 0.56, Horse 2.00 to 1.86; Character 8.25 to 8.72, Shark 1.35 to 1.43, Tuna 0.80 to
-    # 0.85), IoU 0.961 to 0.963, jitter 1.36 to 1.33, 1.16x the optimiser's time where it runs. Each frame's best fit
+    # 0.85), IoU 0.961 to 0.963, jitter 1.36 to 1.33, 1.16x the optimiser's time where it runs; with seed 1 2.80 to
+    # 2.68 % (Enemy_Flying 6.18 to 4.53, Koi 1.09 to 0.71; Character 7.89 to 8.60). Each frame's best fit
     # without the priors between frames: 2.43 %, jitter 1.45; priors x10 in the stitch: 2.60 %; a fourth start set
     # (20, 40 degrees): 2.49 %; 30 iterations at a third of the lr: 2.50 %
     stitch: int = 60
