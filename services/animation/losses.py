@@ -38,6 +38,19 @@ def flow_term(pred: torch.Tensor, flow: torch.Tensor, visible: torch.Tensor, eps
     return track_term(pred[1:] - p, measured, visible, eps=eps)
 
 
+def chromaticity(rgb: torch.Tensor, dark: float = 0.1) -> torch.Tensor:
+    """rgb (T, 3, H, W) in [0, 1] -> (T, 3, H, W) rgb / (r + g + b + 3 dark): the colour without most of its
+    shading (the brightness a turn towards or away from a light changes); ``dark`` damps near-black pixels, whose
+    ratios are noise, towards 0."""
+    return rgb / (rgb.sum(dim=1, keepdim=True) + 3.0 * dark)
+
+
+def colour_term(pred: torch.Tensor, reference: torch.Tensor, shown: torch.Tensor, eps: float = 0.01) -> torch.Tensor:
+    """pred (T, N, 3) the video's chromaticity where the samples project; reference (N, 3) the samples' own;
+    shown (T, N) bool, samples the estimate shows inside the video's mask -> () mean Charbonnier difference."""
+    return track_term(pred, reference.expand_as(pred), shown, eps=eps)
+
+
 def quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Hamilton product of xyzw quaternions (..., 4) x (..., 4) -> (..., 4)."""
     ax, ay, az, aw = a.unbind(-1)

@@ -102,7 +102,7 @@ def observe(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, weights
         size = (max(1, round(W * scale)), max(1, round(H * scale)))
         small = np.stack([cv2.resize(f, size, interpolation=cv2.INTER_AREA) for f in frames])
         flow = flow_mod.dense_flow(small, on_frame=at(1.0, 1.0, T - 1))
-    obs = Observations(camera, trk, valid, tw, masks, flow)
+    obs = Observations(camera, trk, valid, tw, masks, flow, frames=frames)
     info = {"mask_method": method, "vertex_tracks": int(len(chosen)), "joint_tracks": int(len(anchored)),
             "tracks_alive_at_end": float(valid[-1].mean()) if len(valid[-1]) else 0.0}
     return obs, points, info

@@ -3,7 +3,10 @@
 Unknowns are frames 1..T-1 (frame 0 is the rest pose): local quaternions (T-1, J, 4) for every joint (the root's is
 the root rotation, about the root joint) and the root translation (T-1, 3). Every iteration poses all frames at
 once (FK from :mod:`services.rig.kinematics`, top-k skinning of surface samples from :mod:`.deform`), projects them
-and sums: point tracks (vertices and joint anchors), the two-way silhouette chamfer, optionally optical flow at
+and sums: point tracks (vertices and joint anchors), the two-way silhouette chamfer, the colour of the video under
+the samples the current estimate shows against the samples' own colour in the first frame (in chromaticity, which
+shading changes little: a point-sampled stand-in for the paper's RGB term, and the one cue inside the silhouette
+once the point tracks are lost, which on flat-coloured assets is within a few frames), optionally optical flow at
 the points the current estimate shows (off by default: it did not help on the benchmark), where the user gives a
 monocular depth model the agreement of the visible samples' disparity with it, and the paper's temporal priors.
 The schedule follows the paper (AdamW, linear warm-up then linear decay, gradient clipping at 1, best-state reset)
@@ -26,6 +29,7 @@ import time
 from dataclasses import dataclass, field, replace
 from typing import Callable
 
+import cv2
 import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
@@ -64,6 +68,11 @@ class Weights:
     outside: float = 3.0     # the two silhouette terms: 3 beat 1 on 8 of the 9 benchmark clips (front views most)
     coverage: float = 3.0
     flow: float = 0.0        # off: on the benchmark clips DIS flow made the joints worse at 0.5 and at 0.1
+    # the samples' chromaticity against the video's: on the 9-clip bench, against the same code without it on the
+    # same machine, 2.45 to 2.42 % joint error with seed 0 and 2.68 to 2.55 % with seed 1 (Character 8.72 to 8.04
+    # and 8.60 to 8.01, Fox 3.12 to 2.96 and 3.37 to 3.13; Enemy_Flying 4.38 to 4.94 with seed 0), IoU 0.963 to
+    # 0.964, for 1.17x the optimiser's time; 30 made the Enemy_Flying worse still (5.51 %)
+    colour: float = 10.0
     depth: float = 10.0      # with a depth model; on true depth 20 and 30 were no better, 100 and 300 much worse
     smooth: float = 0.2      # lambda_s, on rotation smoothness + 10 x acceleration
     coherence: float = 10.0  # lambda_c
@@ -117,7 +126,8 @@ class Observations:
     """2-D evidence for T frames. ``camera`` at the resolution of ``tracks`` (T, N, 2) pixels, ``valid`` (T, N)
     bool, ``track_weight`` (N,) per-track weight; ``masks`` (T, H, W) bool at any resolution with the camera's
     aspect ratio; ``flow`` (T-1, H', W', 2) forward flow in pixels at its own resolution, or None; ``depth``
-    (T, H'', W'') disparity (1 / depth, up to a per-frame scale and shift) at its own resolution, or None."""
+    (T, H'', W'') disparity (1 / depth, up to a per-frame scale and shift) at its own resolution, or None;
+    ``frames`` (T, H, W, 3) uint8 RGB at the camera's resolution for the colour term, or None."""
 
     camera: Camera
     tracks: np.ndarray
@@ -126,6 +136,7 @@ class Observations:
     masks: np.ndarray
     flow: np.ndarray | None = None
     depth: np.ndarray | None = None
+    frames: np.ndarray | None = None
 
 
 def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, track_points: SurfacePoints,
@@ -153,6 +164,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
         flow = torch.as_tensor(obs.flow, dtype=torch.float32).permute(0, 3, 1, 2)  # (T-1, 2, h, w)
         flow_scale = obs.flow.shape[2] / cam.width  # track pixels -> flow pixels
     use_depth = obs.depth is not None and w.depth > 0
+    use_colour = obs.frames is not None and w.colour > 0
     if use_depth:
         disparity = torch.as_tensor(obs.depth, dtype=torch.float32).unsqueeze(1)  # (T, 1, h, w)
     rest = torch.zeros(T, J, 4)
@@ -208,21 +220,23 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
                 seen &= signed_distance(uv_v, target.sdf) < -0.5  # on the object in the video too
             flow_visible = seen[:-1]
 
-        pairs = shown = None
+        pairs = shown = coloured = None
 
         def loss_fn(refresh: bool):
-            nonlocal pairs, shown
+            nonlocal pairs, shown, coloured
             qf, tf = full(q, tr)
             R, t, _ = joint_transforms(jt, parents, qf, tf)
             uv_s, z_s = scam.project(skin(view.samples, R, t))
             uv_t = cam.project(skin(track_points, R, t))[0] * track_scale
             if refresh or pairs is None:
                 pairs = coverage_pairs(uv_s, target, view.radius)
-                if use_depth:  # samples the estimate shows, well inside the video's mask
+                if use_depth or use_colour:  # samples the estimate shows, inside the video's mask
                     with torch.no_grad():
-                        shown = point_visible(uv_s, z_s, uv_s, z_s, cell=1.5 / math.sqrt(view.density),
-                                              tol=config.depth_term_tolerance)
-                        shown &= signed_distance(uv_s, target.sdf) < -1.5
+                        seen = point_visible(uv_s, z_s, uv_s, z_s, cell=1.5 / math.sqrt(view.density),
+                                             tol=config.depth_term_tolerance)
+                        inner = signed_distance(uv_s, target.sdf)
+                        shown = seen & (inner < -1.5)
+                        coloured = seen & (inner < -1.0) & view.colour_known
             terms = image_terms(view, uv_s, uv_t, pairs)
             terms.update(prior_terms(qf, tf))
             total = image_cost(terms) + stage.priors * prior_cost(terms)
@@ -230,6 +244,10 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
                 terms["flow"] = losses.flow_term(uv_t * (flow_scale / track_scale), flow, flow_visible) \
                     * (REFERENCE / max(flow.shape[-2:]))
                 total = total + w.flow * terms["flow"]
+            if use_colour:
+                terms["colour"] = losses.colour_term(sample_at(view.colour, uv_s).transpose(1, 2),
+                                                     view.sample_colour, coloured)
+                total = total + w.colour * terms["colour"]
             if use_depth:
                 with torch.no_grad():
                     seen = sample_at(disparity, uv_s * (disparity.shape[-1] / scam.width))[:, 0]
@@ -284,7 +302,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
         return best
 
     first = config.stages[0]
-    view = _view(jt, parents, rest[:1], samples, obs, first)
+    view = _view(jt, parents, rest[:1], samples, obs, first, use_colour)
 
     def score(quats: torch.Tensor, translation: torch.Tensor | None = None) -> torch.Tensor:
         """quats (T, J, 4), translation (T, 3) or None (zero) -> (T,) each frame's weighted image terms."""
@@ -329,7 +347,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
                       "start": chosen if chosen < len(starts) else "stitched",
                       "stitched": stitched}]
     for stage in config.stages[1:]:
-        view = _view(jt, parents, rest[:1], samples, obs, stage)
+        view = _view(jt, parents, rest[:1], samples, obs, stage, use_colour)
         best = fit_stage(stage, view, q, tr, curves)
         stages_report.append({"mask_side": stage.mask_side, "samples": view.samples.count,
                               "iterations": stage.iterations, "best_loss": best})
@@ -343,7 +361,9 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
 @dataclass
 class _View:
     """One stage's view of the masks: the camera at the masks' ``target`` resolution, the ``samples`` it uses,
-    their density on the rest pose (per square pixel), the coverage radius, and pixels to reference pixels."""
+    their density on the rest pose (per square pixel), the coverage radius, and pixels to reference pixels; with
+    video frames, their chromaticity ``colour`` (T, 3, h, w) at the masks' resolution, and ``sample_colour``
+    (N, 3) the samples' own, read off frame 0 where the rest pose shows them (``colour_known`` (N,) bool)."""
 
     camera: Camera
     target: MaskTarget
@@ -351,19 +371,32 @@ class _View:
     density: float
     radius: float
     sil_scale: float
+    colour: torch.Tensor | None = None
+    sample_colour: torch.Tensor | None = None
+    colour_known: torch.Tensor | None = None
 
 
 def _view(jt: torch.Tensor, parents: list[int], rest: torch.Tensor, samples: SurfacePoints, obs: Observations,
-          stage: Stage) -> _View:
-    """rest (1, J, 4) identity quaternions: frame 0's projection measures the samples' density."""
+          stage: Stage, colour: bool) -> _View:
+    """rest (1, J, 4) identity quaternions: frame 0's projection measures the samples' density (and, with
+    ``colour``, shows which samples frame 0's colours belong to)."""
     target = _mask_target(obs.masks, obs.camera, stage.mask_side)
     scam = obs.camera.resized(*target.size)
     sub = SurfacePoints(samples.rest[: stage.samples], samples.joint[: stage.samples],
                         samples.weight[: stage.samples])
     with torch.no_grad():
         R0, t0, _ = joint_transforms(jt, parents, rest, torch.zeros(1, 3))
-        density = sample_density(scam.project(skin(sub, R0, t0))[0][0], target)
-    return _View(scam, target, sub, density, max(0.5, 0.75 / math.sqrt(density)), REFERENCE / max(target.size))
+        uv0, z0 = scam.project(skin(sub, R0, t0))
+        density = sample_density(uv0[0], target)
+    view = _View(scam, target, sub, density, max(0.5, 0.75 / math.sqrt(density)), REFERENCE / max(target.size))
+    if colour:
+        small = np.stack([cv2.resize(f, target.size, interpolation=cv2.INTER_AREA) for f in obs.frames])
+        view.colour = losses.chromaticity(torch.as_tensor(small, dtype=torch.float32).permute(0, 3, 1, 2) / 255.0)
+        with torch.no_grad():
+            view.sample_colour = sample_at(view.colour[:1], uv0)[0].T
+            view.colour_known = (point_visible(uv0, z0, uv0, z0, cell=1.5 / math.sqrt(density), tol=0.01)
+                                 & (signed_distance(uv0, target.sdf[:1]) < -1.0))[0]
+    return view
 
 
 def _root_starts(angle_sets: tuple[tuple[float, ...], ...], rest: torch.Tensor, rotation: np.ndarray,

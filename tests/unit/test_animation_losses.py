@@ -10,7 +10,8 @@ from scipy.spatial.transform import Rotation
 
 from services.animation import losses
 from services.animation.optimize import _viterbi
-from services.animation.silhouette import MaskTarget, coverage_pairs, coverage_term, outside_term, sample_density
+from services.animation.silhouette import (MaskTarget, coverage_pairs, coverage_term, outside_term, sample_at,
+                                           sample_density)
 
 
 def _square_case(offset: float):
@@ -108,3 +109,32 @@ def test_stitching_finds_the_cheapest_sequence_of_starts():
 
     best = min(itertools.product(range(3), repeat=6), key=cost)
     assert _viterbi(unary, pair).tolist() == list(best)
+
+
+def test_colour_term_ignores_shading_and_pulls_samples_onto_their_colour():
+    # a red left half and a blue right half; shading the blue half darker leaves its chromaticity
+    img = torch.zeros(1, 3, 32, 32)
+    img[0, 0, :, :16] = 0.8
+    img[0, 2, :, 16:] = 0.8
+    shaded = img.clone()
+    shaded[0, :, :, 16:] *= 0.6
+    a, b = losses.chromaticity(img), losses.chromaticity(shaded)
+    assert float((a[..., 16:] - b[..., 16:]).abs().max()) < 0.15  # 40 % darker: 0.73 -> 0.62 (dark pixels damped)
+    assert float((a[..., :16] - a[..., 16:]).abs().max()) > 0.5
+    # red samples 2 px into the blue half (within the blur) move back across the edge under the term's gradient
+    blurred = torch.nn.functional.avg_pool2d(a, 5, stride=1, padding=2, count_include_pad=False)
+    reference = a[0, :, 16, 4].expand(8, 3)
+    uv = torch.stack([torch.full((8,), 17.0), torch.linspace(8, 24, 8)], -1)[None].requires_grad_(True)
+    shown = torch.ones(1, 8, dtype=torch.bool)
+
+    def cost(which=shown):
+        return losses.colour_term(sample_at(blurred, uv).transpose(1, 2), reference, which)
+
+    start = float(cost().detach())
+    for _ in range(100):
+        (g,) = torch.autograd.grad(cost(), uv)
+        with torch.no_grad():
+            uv -= 20.0 * g
+    assert float(cost().detach()) < 0.2 * start
+    assert float(uv.detach()[0, :, 0].max()) < 15.5
+    assert float(cost(~shown).detach()) == 0.0  # samples the estimate does not show cost nothing

@@ -37,7 +37,7 @@ def test_recovers_a_known_motion(background, flow):
     config = replace(SMALL, optimize=replace(SMALL.optimize, weights=Weights(flow=flow)))
     r = run_case(tube_case(seconds=2.0, background=background), size=256, config=config)
     assert r["frames"] == 20 and r["mask_method"] == ("white" if background == "white" else "static")
-    assert r["joint_error_pct"] < 3.5  # measured 2.3 (white) and 2.0 (noise) % of the bbox diagonal
+    assert r["joint_error_pct"] < 3.5  # measured 0.9 (white) and 2.1 (noise) % of the bbox diagonal
     assert r["iou"] > 0.94 and r["iou_min"] > 0.9  # measured 0.965 / 0.958 means
     assert r["jitter_ratio"] < 3.0
 
@@ -52,8 +52,8 @@ def test_turned_starts_recover_a_turn_out_of_the_image_plane():
     for starts in (((),), Config().starts):
         config = replace(SMALL, optimize=replace(SMALL.optimize, starts=starts))
         errors[len(starts)] = run_case(case, size=256, config=config)["joint_error_pct"]
-    assert errors[1] > 15.0  # measured 27.8 % of the bbox diagonal from the rest pose alone
-    assert errors[3] < 6.0  # and 4.2 % with the turned starts (4.0 without the start stitched from their fits)
+    assert errors[1] > 15.0  # measured 27.4 % of the bbox diagonal from the rest pose alone
+    assert errors[3] < 6.0  # and 4.6 % with the turned starts
 
 
 def test_progress_and_cancellation(tmp_path):
