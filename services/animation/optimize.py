@@ -232,11 +232,12 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
                 pairs = coverage_pairs(uv_s, target, view.radius)
                 if use_depth or use_colour:  # samples the estimate shows, inside the video's mask
                     with torch.no_grad():
-                        seen = point_visible(uv_s, z_s, uv_s, z_s, cell=1.5 / math.sqrt(view.density),
-                                             tol=config.depth_term_tolerance)
+                        seen = _unhidden(uv_s, z_s, view.density, config.depth_term_tolerance)
                         inner = signed_distance(uv_s, target.sdf)
-                        shown = seen & (inner < -1.5)
-                        coloured = seen & (inner < -1.0) & view.colour_known
+                        if use_depth:
+                            shown = seen & (inner < -1.5)
+                        if use_colour:
+                            coloured = seen & (inner < -1.0) & view.colour_known
             terms = image_terms(view, uv_s, uv_t, pairs)
             terms.update(prior_terms(qf, tf))
             total = image_cost(terms) + stage.priors * prior_cost(terms)
@@ -302,7 +303,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
         return best
 
     first = config.stages[0]
-    view = _view(jt, parents, rest[:1], samples, obs, first, use_colour)
+    view = _view(jt, parents, rest[:1], samples, obs, first, use_colour, config.depth_term_tolerance)
 
     def score(quats: torch.Tensor, translation: torch.Tensor | None = None) -> torch.Tensor:
         """quats (T, J, 4), translation (T, 3) or None (zero) -> (T,) each frame's weighted image terms."""
@@ -347,7 +348,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
                       "start": chosen if chosen < len(starts) else "stitched",
                       "stitched": stitched}]
     for stage in config.stages[1:]:
-        view = _view(jt, parents, rest[:1], samples, obs, stage, use_colour)
+        view = _view(jt, parents, rest[:1], samples, obs, stage, use_colour, config.depth_term_tolerance)
         best = fit_stage(stage, view, q, tr, curves)
         stages_report.append({"mask_side": stage.mask_side, "samples": view.samples.count,
                               "iterations": stage.iterations, "best_loss": best})
@@ -377,9 +378,9 @@ class _View:
 
 
 def _view(jt: torch.Tensor, parents: list[int], rest: torch.Tensor, samples: SurfacePoints, obs: Observations,
-          stage: Stage, colour: bool) -> _View:
+          stage: Stage, colour: bool, tol: float) -> _View:
     """rest (1, J, 4) identity quaternions: frame 0's projection measures the samples' density (and, with
-    ``colour``, shows which samples frame 0's colours belong to)."""
+    ``colour``, shows which samples frame 0's colours belong to: those no other sample hides by more than ``tol``)."""
     target = _mask_target(obs.masks, obs.camera, stage.mask_side)
     scam = obs.camera.resized(*target.size)
     sub = SurfacePoints(samples.rest[: stage.samples], samples.joint[: stage.samples],
@@ -394,9 +395,14 @@ def _view(jt: torch.Tensor, parents: list[int], rest: torch.Tensor, samples: Sur
         view.colour = losses.chromaticity(torch.as_tensor(small, dtype=torch.float32).permute(0, 3, 1, 2) / 255.0)
         with torch.no_grad():
             view.sample_colour = sample_at(view.colour[:1], uv0)[0].T
-            view.colour_known = (point_visible(uv0, z0, uv0, z0, cell=1.5 / math.sqrt(density), tol=0.01)
-                                 & (signed_distance(uv0, target.sdf[:1]) < -1.0))[0]
+            view.colour_known = (_unhidden(uv0, z0, density, tol) & (signed_distance(uv0, target.sdf[:1]) < -1.0))[0]
     return view
+
+
+def _unhidden(uv: torch.Tensor, z: torch.Tensor, density: float, tol: float) -> torch.Tensor:
+    """uv (T, N, 2) pixels, z (T, N) depths of surface samples with ``density`` per square pixel -> (T, N) bool:
+    the samples that no other sample hides by more than ``tol`` (:func:`point_visible` on their own z-buffer)."""
+    return point_visible(uv, z, uv, z, cell=1.5 / math.sqrt(density), tol=tol)
 
 
 def _root_starts(angle_sets: tuple[tuple[float, ...], ...], rest: torch.Tensor, rotation: np.ndarray,

@@ -11,6 +11,7 @@ import torch
 
 from services.animation.depth import DepthModel, DepthModelConfig, DepthModelError
 from services.animation.losses import depth_term
+from services.animation.optimize import Weights
 from services.animation.protocol import run_case, true_disparity, tube_case
 
 FIXTURES = Path(__file__).resolve().parent.parent / "fixtures" / "depth"
@@ -83,14 +84,16 @@ def test_files_that_are_not_depth_models_are_refused_clearly(tmp_path):
         DepthModel(FIXTURES / "brightness.onnx", DepthModelConfig(output="inverse"))
 
 
-def test_fit_with_true_disparity_uses_the_depth_term():
+@pytest.mark.parametrize("colour", [10.0, 0.0])  # with and without the colour term, which shares its visibility
+def test_fit_with_true_disparity_uses_the_depth_term(colour):
     from tests.unit.test_animation_recovery import SMALL
 
     case = tube_case(seconds=2.0)
     truth = true_disparity(case, 256)
     assert truth.shape == (60, 256, 256) and (truth > 0).any() and (truth[truth > 0] > 0.2).all()
     torch.set_num_threads(1)
-    r = run_case(case, size=256, config=SMALL, oracle_depth=True)
+    config = replace(SMALL, optimize=replace(SMALL.optimize, weights=Weights(colour=colour)))
+    r = run_case(case, size=256, config=config, oracle_depth=True)
     assert r["joint_error_pct"] < 3.5 and r["iou"] > 0.94
     curve = r["loss_curves"]["depth"]
     assert curve[-1] < 0.5 * curve[0]
