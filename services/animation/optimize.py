@@ -13,7 +13,8 @@ The schedule follows the paper (AdamW, linear warm-up then linear decay, gradien
 and adds coarse-to-fine stages: few samples on small masks first, then more on larger ones.
 A turn out of the image plane changes the silhouette only to second order at the rest pose, so a fit started
 there leaves a body that falls towards or away from the camera upright; the first stage therefore also runs from
-per-frame turned starts (:func:`_root_starts`). Each start's fit can be right on some frames and wrong on others,
+per-frame turned starts (:func:`_root_starts`; turned at the root and, where the root sits at the feet, at the
+body: :func:`_pivots`). Each start's fit can be right on some frames and wrong on others,
 so the first stage then runs once more from a start stitched from them frame by frame (:func:`_viterbi` over each
 frame's image terms and the priors between consecutive frames), and the fit goes on from whichever of these ended
 the stage lowest.
@@ -108,7 +109,10 @@ class Config:
     # where the first stage starts from (see _root_starts): the rest pose, and two sets of root turns out of the
     # image plane. On the 9-clip bench they took the joint error from 3.14 to 2.79 %, IoU 0.955 to 0.959 (the
     # Character falling backwards seen from the front 12.19 to 9.26 %, Koi 1.01 to 0.92, tube 0.60 to 0.50, no
-    # clip worse) for a median 1.6x the optimiser's time (1.1x where the turned starts pick no turn and are skipped)
+    # clip worse) for a median 1.6x the optimiser's time (1.1x where the turned starts pick no turn and are skipped).
+    # Turning the body as well where the root sits at the feet (_pivots): 2.32 to 2.04 % with seed 0 and 2.57 to
+    # 2.28 % with seed 1 (Character 7.82 to 5.35 and 8.06 to 5.53; Fox and Horse within 0.07; the other clips have
+    # no such pivot), for 1.2x the Fox's time and the same for the Character
     starts: tuple[tuple[float, ...], ...] = ((), (45.0, 90.0), (30.0, 60.0))
     # iterations of the first stage from the start stitched frame by frame from the starts' fits (0: none). On the
     # 9-clip bench, against the same code without it on the same machine: 2.65 to 2.45 % joint error (Enemy_Flying
@@ -314,7 +318,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
                                       per_frame=True))
 
     with torch.no_grad():
-        starts = _root_starts(config.starts or ((),), rest, cam.rotation, score)
+        starts = _root_starts(config.starts or ((),), rest, cam.rotation, score, _pivots(parents, samples))
     total_iters += (len(starts) - 1) * first.iterations + (config.stitch if len(starts) > 1 else 0)
     runs = []
     for s in starts:
@@ -405,41 +409,62 @@ def _unhidden(uv: torch.Tensor, z: torch.Tensor, density: float, tol: float) -> 
     return point_visible(uv, z, uv, z, cell=1.5 / math.sqrt(density), tol=tol)
 
 
+def _pivots(parents: list[int], samples: SurfacePoints, share: tuple[float, float] = (0.9, 0.99)) -> list[int]:
+    """The joints the turned starts turn about: the root, and each child of the root whose subtree carries a part
+    of the samples' skin weight in the range ``share``: the body of a rig whose root sits at the feet, with the
+    body, the IK targets and the planted feet as its children (the benchmark's Character falls backwards by its
+    Body joint while its root stays still, so turning the root lifts the feet too; its Body carries 98 %, the Fox's
+    and the Horse's 96 %). A child that carries all the weight turns the mesh as the root does, up to a
+    translation the fit finds; one that carries less (the tube's, the fishes' and the Crab's, 56 to 68 %) is a
+    part of the body that the turn would tear off the rest."""
+    top = list(range(len(parents)))  # each joint's ancestor among the root's children (the root: itself)
+    for j, p in enumerate(parents):
+        if p > 0:
+            top[j] = top[p]
+    load = torch.zeros(len(parents)).index_add_(0, samples.joint.reshape(-1), samples.weight.reshape(-1))
+    carried = torch.zeros(len(parents)).index_add_(0, torch.as_tensor(top), load) / load.sum().clamp_min(1e-12)
+    return [0] + [j for j, p in enumerate(parents) if p == 0 and share[0] <= carried[j] < share[1]]
+
+
 def _root_starts(angle_sets: tuple[tuple[float, ...], ...], rest: torch.Tensor, rotation: np.ndarray,
-                 score: Callable[[torch.Tensor], torch.Tensor]) -> list[torch.Tensor]:
+                 score: Callable[[torch.Tensor], torch.Tensor], pivots: list[int] = (0,)) -> list[torch.Tensor]:
     """Starts for the fit, one per set of ``angle_sets`` (duplicates dropped): for every frame, the rest pose
-    turned about the root joint by the candidate of the set that ``score`` rates best on that frame. A set's
-    candidates: no turn, and each of +-its angles in degrees about the camera's horizontal and vertical axes
-    (rows 0 and 1 of the world-to-camera ``rotation`` (3, 3)), the turns out of the image plane that the
-    silhouette alone cannot start (its gradient vanishes at the rest pose). Each distinct turn is scored once;
-    a set with no angles is the rest pose, unscored.
+    turned about one of the ``pivots`` (joint indices, the root first; see :func:`_pivots`) by the candidate of
+    the set that ``score`` rates best on that frame. A set's candidates: no turn, and each of +-its angles in
+    degrees about the camera's horizontal and vertical axes (rows 0 and 1 of the world-to-camera ``rotation``
+    (3, 3)) at each pivot, the turns out of the image plane that the silhouette alone cannot start (its gradient
+    vanishes at the rest pose). Each distinct turn is scored once; a set with no angles is the rest pose, unscored.
 
     rest (T, J, 4) identity quaternions; score maps poses (T, J, 4) to per-frame costs (T,). Returns a list of
     (T, J, 4); frame 0 stays at rest.
     """
-    costs: dict[tuple[int, float], torch.Tensor] = {}  # (axis, signed degrees) -> (T,)
+    costs: dict[tuple[int, int, float], torch.Tensor] = {}  # (pivot, axis, signed degrees) -> (T,)
 
     def turn(axis: int, degrees: float) -> torch.Tensor:
+        # a local rotation at rest: the pivot's parent frame has the world's axes
         return torch.as_tensor(Rotation.from_rotvec(math.radians(degrees) * rotation[axis]).as_quat(),
                                dtype=torch.float32)
 
-    def cost(key: tuple[int, float]) -> torch.Tensor:
+    def turned(key: tuple[int, int, float], quats: torch.Tensor) -> torch.Tensor:
+        if key[2] != 0.0:
+            quats[:, key[0]] = turn(*key[1:])
+        return quats
+
+    def cost(key: tuple[int, int, float]) -> torch.Tensor:
         if key not in costs:
-            quats = rest.clone()
-            if key[1] != 0.0:
-                quats[:, 0] = turn(*key)
-            costs[key] = score(quats)
+            costs[key] = score(turned(key, rest.clone()))
         return costs[key]
 
     starts: list[torch.Tensor] = []
     for angles in angle_sets:
         out = rest.clone()
         if angles:
-            keys = [(0, 0.0)] + [(axis, sign * a) for axis in (0, 1) for a in angles for sign in (1.0, -1.0)]
+            keys = [(0, 0, 0.0)] + [(j, axis, sign * a) for j in pivots for axis in (0, 1) for a in angles
+                                    for sign in (1.0, -1.0)]
             pick = torch.stack([cost(k) for k in keys]).argmin(0)
             pick[0] = 0
             for i, key in enumerate(keys[1:], start=1):
-                out[pick == i, 0] = turn(*key)
+                out[pick == i] = turned(key, rest[pick == i].clone())
         if not any(torch.equal(out, other) for other in starts):
             starts.append(out)
     return starts

@@ -1,4 +1,4 @@
-"""The silhouette chamfer and the temporal priors of the motion optimiser, and how it stitches its starts."""
+"""The silhouette chamfer and the temporal priors of the motion optimiser, and how it builds and stitches its starts."""
 from __future__ import annotations
 
 import itertools
@@ -9,7 +9,8 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from services.animation import losses
-from services.animation.optimize import _viterbi
+from services.animation.deform import SurfacePoints
+from services.animation.optimize import _pivots, _root_starts, _viterbi
 from services.animation.silhouette import (MaskTarget, coverage_pairs, coverage_term, outside_term, sample_at,
                                            sample_density)
 
@@ -109,6 +110,36 @@ def test_stitching_finds_the_cheapest_sequence_of_starts():
 
     best = min(itertools.product(range(3), repeat=6), key=cost)
     assert _viterbi(unary, pair).tolist() == list(best)
+
+
+def _skinned_to(load: list[float]) -> SurfacePoints:
+    """Surface samples, one per joint, each skinned wholly to its joint and weighing ``load[j]`` of the surface."""
+    J = len(load)
+    return SurfacePoints(torch.zeros(J, 3), torch.arange(J)[:, None], torch.as_tensor(load)[:, None])
+
+
+def test_turned_starts_also_turn_the_body_of_a_rig_rooted_at_the_feet():
+    # root (0) at the feet; its children: the body (1, with the arm 3 below it) and a planted foot (2)
+    parents = [-1, 0, 0, 1]
+    assert _pivots(parents, _skinned_to([0.0, 0.5, 0.03, 0.47])) == [0, 1]
+    assert _pivots(parents, _skinned_to([0.0, 0.6, 0.4, 0.0])) == [0]  # a leg that big is not a planted foot
+    assert _pivots(parents, _skinned_to([0.0, 0.7, 0.0, 0.3])) == [0]  # the body is everything: same as the root
+    # a frame whose video shows the body turned 30 degrees about the camera's horizontal axis (the world's x)
+    T = 3
+    rest = torch.zeros(T, 4, 4)
+    rest[..., 3] = 1.0
+    body_turn = torch.as_tensor(Rotation.from_rotvec([math.radians(30.0), 0.0, 0.0]).as_quat(), dtype=torch.float32)
+
+    def score(quats):  # (T, J, 4) -> (T,): frame 2 wants the body turned and the root still
+        miss = (quats[:, 1] - body_turn).norm(dim=-1) + (quats[:, 0] - rest[0, 0]).norm(dim=-1)
+        return torch.where(torch.arange(T) == 2, miss, torch.zeros(T) + 1.0)
+
+    starts = _root_starts(((), (30.0, 60.0)), rest, np.eye(3), score, pivots=[0, 1])
+    assert len(starts) == 2 and torch.equal(starts[0], rest)
+    assert torch.allclose(starts[1][2, 1], body_turn) and torch.equal(starts[1][2, 0], rest[0, 0])
+    assert torch.equal(starts[1][:2], rest[:2])  # frame 0 stays at rest; frame 1 prefers no turn (all cost 1)
+    # without the pivot no root turn beats standing still, so the turned set is the rest pose again (dropped)
+    assert len(_root_starts(((), (30.0, 60.0)), rest, np.eye(3), score)) == 1
 
 
 def test_colour_term_ignores_shading_and_pulls_samples_onto_their_colour():
