@@ -28,7 +28,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field, replace
-from typing import Callable
+from typing import Callable, Sequence
 
 import cv2
 import numpy as np
@@ -427,7 +427,7 @@ def _pivots(parents: list[int], samples: SurfacePoints, share: tuple[float, floa
 
 
 def _root_starts(angle_sets: tuple[tuple[float, ...], ...], rest: torch.Tensor, rotation: np.ndarray,
-                 score: Callable[[torch.Tensor], torch.Tensor], pivots: list[int] = (0,)) -> list[torch.Tensor]:
+                 score: Callable[[torch.Tensor], torch.Tensor], pivots: Sequence[int] = (0,)) -> list[torch.Tensor]:
     """Starts for the fit, one per set of ``angle_sets`` (duplicates dropped): for every frame, the rest pose
     turned about one of the ``pivots`` (joint indices, the root first; see :func:`_pivots`) by the candidate of
     the set that ``score`` rates best on that frame. A set's candidates: no turn, and each of +-its angles in
