@@ -45,10 +45,12 @@ def chromaticity(rgb: torch.Tensor, dark: float = 0.1) -> torch.Tensor:
     return rgb / (rgb.sum(dim=1, keepdim=True) + 3.0 * dark)
 
 
-def colour_term(pred: torch.Tensor, reference: torch.Tensor, shown: torch.Tensor, eps: float = 0.01) -> torch.Tensor:
+def colour_term(pred: torch.Tensor, reference: torch.Tensor, shown: torch.Tensor, eps: float = 0.01, *,
+                per_frame: bool = False) -> torch.Tensor:
     """pred (T, N, 3) the video's chromaticity where the samples project; reference (N, 3) the samples' own;
-    shown (T, N) bool, samples the estimate shows inside the video's mask -> () mean Charbonnier difference."""
-    return track_term(pred, reference.expand_as(pred), shown, eps=eps)
+    shown (T, N) bool, samples the estimate shows inside the video's mask -> () mean Charbonnier difference
+    (``per_frame``: (T,), as :func:`track_term`)."""
+    return track_term(pred, reference.expand_as(pred), shown, eps=eps, per_frame=per_frame)
 
 
 def quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -99,6 +101,13 @@ def coherence(q: torch.Tensor, parents: list[int]) -> torch.Tensor:
 def translation_smoothness(x: torch.Tensor) -> torch.Tensor:
     """x (T, 3) -> () mean |x_{t+1} - x_t|^2."""
     return (x[1:] - x[:-1]).pow(2).sum(-1).mean()
+
+
+def translation_acceleration(x: torch.Tensor) -> torch.Tensor:
+    """x (T, 3) -> () mean |x_{t+1} - 2 x_t + x_{t-1}|^2; 0 for fewer than 3 frames."""
+    if x.shape[0] < 3:
+        return x.new_zeros(())
+    return (x[2:] - 2.0 * x[1:-1] + x[:-2]).pow(2).sum(-1).mean()
 
 
 def depth_term(pred: torch.Tensor, measured: torch.Tensor, valid: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:

@@ -16,8 +16,8 @@ there leaves a body that falls towards or away from the camera upright; the firs
 per-frame turned starts (:func:`_root_starts`; turned at the root and, where the root sits at the feet, at the
 body: :func:`_pivots`). Each start's fit can be right on some frames and wrong on others,
 so the first stage then runs once more from a start stitched from them frame by frame (:func:`_viterbi` over each
-frame's image terms and the priors between consecutive frames), and the fit goes on from whichever of these ended
-the stage lowest.
+frame's image terms, colour included, at the last stage's resolution, and the priors between consecutive frames),
+and the fit goes on from whichever of these ended the stage lowest.
 
 Image-space terms are in pixels of a ``reference`` resolution (256 on the long side), whatever resolution each
 term is computed at, so fixed weights replace the paper's calibration at iteration 0 (which divides by the RGB
@@ -78,6 +78,12 @@ class Weights:
     smooth: float = 0.2      # lambda_s, on rotation smoothness + 10 x acceleration
     coherence: float = 10.0  # lambda_c
     root: float = 1.0        # lambda_r, on root translation (normalised units) and root rotation smoothness
+    # on the root translation's acceleration (normalised units): without it the root jumped for a frame at no cost
+    # (the Character's, which stays put, by 23 % of the diagonal at frame 39). With the stitch scored at the last
+    # stage's view (below), 9-clip bench on one machine, seed 0: 1.91 to 1.83 % joint error (Enemy_Flying 4.84 to
+    # 4.45, Horse 1.82 to 1.72, Character 3.88 to 3.70), jitter 1.29 to 1.21; alone, without that: 2.04 to 2.01 %
+    # (seed 0) and 2.28 to 2.27 % (seed 1), jitter 1.32 to 1.21
+    root_acceleration: float = 30.0
 
 
 @dataclass(frozen=True)
@@ -120,7 +126,11 @@ class Config:
     # 0.85), IoU 0.961 to 0.963, jitter 1.36 to 1.33, 1.16x the optimiser's time where it runs; with seed 1 2.80 to
     # 2.68 % (Enemy_Flying 6.18 to 4.53, Koi 1.09 to 0.71; Character 7.89 to 8.60). Each frame's best fit
     # without the priors between frames: 2.43 %, jitter 1.45; priors x10 in the stitch: 2.60 %; a fourth start set
-    # (20, 40 degrees): 2.49 %; 30 iterations at a third of the lr: 2.50 %
+    # (20, 40 degrees): 2.49 %; 30 iterations at a third of the lr: 2.50 %. Each frame scored at the last stage's
+    # masks with the colour term rather than at the first stage's without it (the root acceleration prior on both
+    # sides, one machine): 2.01 to 1.83 % with seed 0 (Character 4.86 to 3.70: its first fall is the body's, not
+    # the root's turned with the feet turned back, which the coarse masks could not tell apart; Enemy_Flying 4.40
+    # to 4.45) and 2.27 to 2.24 % with seed 1; at the middle stage's masks 1.87 and 2.24 %
     stitch: int = 60
     seed: int = 0
 
@@ -192,11 +202,13 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
         """qf (T, J, 4), tf (T, 3) -> the paper's temporal priors."""
         return {"rotation": losses.rotation_smoothness(qf[:, 1:]) + 10.0 * losses.rotation_acceleration(qf[:, 1:]),
                 "coherence": losses.coherence(qf, parents),
-                "root": losses.translation_smoothness(tf) + losses.rotation_smoothness(qf[:, 0])}
+                "root": losses.translation_smoothness(tf) + losses.rotation_smoothness(qf[:, 0]),
+                "root_acceleration": losses.translation_acceleration(tf)}
 
     def prior_cost(terms: dict[str, torch.Tensor]) -> torch.Tensor:
         """The weighted sum of :func:`prior_terms`' terms."""
-        return w.smooth * terms["rotation"] + w.coherence * terms["coherence"] + w.root * terms["root"]
+        return (w.smooth * terms["rotation"] + w.coherence * terms["coherence"] + w.root * terms["root"]
+                + w.root_acceleration * terms["root_acceleration"])
 
     def transitions(fits: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
         """S fits (quaternions (T, J, 4), translation (T, 3)) -> (S, S, T-1): the priors' cost of frame t of fit
@@ -241,7 +253,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
                         if use_depth:
                             shown = seen & (inner < -1.5)
                         if use_colour:
-                            coloured = seen & (inner < -1.0) & view.colour_known
+                            coloured = _coloured(view, seen, inner)
             terms = image_terms(view, uv_s, uv_t, pairs)
             terms.update(prior_terms(qf, tf))
             total = image_cost(terms) + stage.priors * prior_cost(terms)
@@ -250,8 +262,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
                     * (REFERENCE / max(flow.shape[-2:]))
                 total = total + w.flow * terms["flow"]
             if use_colour:
-                terms["colour"] = losses.colour_term(sample_at(view.colour, uv_s).transpose(1, 2),
-                                                     view.sample_colour, coloured)
+                terms["colour"] = _colour_term(view, uv_s, coloured)
                 total = total + w.colour * terms["colour"]
             if use_depth:
                 with torch.no_grad():
@@ -307,18 +318,28 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
         return best
 
     first = config.stages[0]
-    view = _view(jt, parents, rest[:1], samples, obs, first, use_colour, config.depth_term_tolerance)
+    views = [_view(jt, parents, rest[:1], samples, obs, stage, use_colour, config.depth_term_tolerance)
+             for stage in config.stages]
+    view = views[0]
 
-    def score(quats: torch.Tensor, translation: torch.Tensor | None = None) -> torch.Tensor:
-        """quats (T, J, 4), translation (T, 3) or None (zero) -> (T,) each frame's weighted image terms."""
+    def score(view: _View, quats: torch.Tensor, translation: torch.Tensor | None = None, colour: bool = False
+              ) -> torch.Tensor:
+        """quats (T, J, 4), translation (T, 3) or None (zero) -> (T,) each frame's weighted image terms at
+        ``view``, with ``colour`` the colour term too."""
         R, t, _ = joint_transforms(jt, parents, quats, torch.zeros(T, 3) if translation is None else translation)
-        uv_s = view.camera.project(skin(view.samples, R, t))[0]
+        uv_s, z_s = view.camera.project(skin(view.samples, R, t))
         uv_t = cam.project(skin(track_points, R, t))[0] * track_scale
-        return image_cost(image_terms(view, uv_s, uv_t, coverage_pairs(uv_s, view.target, view.radius),
+        cost = image_cost(image_terms(view, uv_s, uv_t, coverage_pairs(uv_s, view.target, view.radius),
                                       per_frame=True))
+        if colour:
+            seen = _unhidden(uv_s, z_s, view.density, config.depth_term_tolerance)
+            coloured = _coloured(view, seen, signed_distance(uv_s, view.target.sdf))
+            cost = cost + w.colour * _colour_term(view, uv_s, coloured, per_frame=True)
+        return cost
 
     with torch.no_grad():
-        starts = _root_starts(config.starts or ((),), rest, cam.rotation, score, _pivots(parents, samples))
+        starts = _root_starts(config.starts or ((),), rest, cam.rotation, lambda quats: score(view, quats),
+                              _pivots(parents, samples))
     total_iters += (len(starts) - 1) * first.iterations + (config.stitch if len(starts) > 1 else 0)
     runs = []
     for s in starts:
@@ -331,7 +352,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
     if config.stitch and len(runs) > 1:
         with torch.no_grad():
             fits = [full(r[1], r[2]) for r in runs]
-            path = _viterbi(torch.stack([score(*f) for f in fits]) / T,
+            path = _viterbi(torch.stack([score(views[-1], *f, colour=use_colour) for f in fits]) / T,
                             first.priors * transitions(fits) / (T - 1))[1:]
         if len(set(path.tolist())) > 1:
             frames = torch.arange(T - 1)
@@ -351,8 +372,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
                       "start_losses": [r[0] for r in runs[:len(starts)]],
                       "start": chosen if chosen < len(starts) else "stitched",
                       "stitched": stitched}]
-    for stage in config.stages[1:]:
-        view = _view(jt, parents, rest[:1], samples, obs, stage, use_colour, config.depth_term_tolerance)
+    for stage, view in zip(config.stages[1:], views[1:]):
         best = fit_stage(stage, view, q, tr, curves)
         stages_report.append({"mask_side": stage.mask_side, "samples": view.samples.count,
                               "iterations": stage.iterations, "best_loss": best})
@@ -401,6 +421,20 @@ def _view(jt: torch.Tensor, parents: list[int], rest: torch.Tensor, samples: Sur
             view.sample_colour = sample_at(view.colour[:1], uv0)[0].T
             view.colour_known = (_unhidden(uv0, z0, density, tol) & (signed_distance(uv0, target.sdf[:1]) < -1.0))[0]
     return view
+
+
+def _coloured(view: _View, seen: torch.Tensor, inner: torch.Tensor) -> torch.Tensor:
+    """seen (T, N) the samples no other hides, inner (T, N) their signed distance to the video's mask in pixels ->
+    (T, N) bool: the samples whose colour the colour term compares, those seen inside the mask whose own colour
+    frame 0 shows."""
+    return seen & (inner < -1.0) & view.colour_known
+
+
+def _colour_term(view: _View, uv: torch.Tensor, coloured: torch.Tensor, per_frame: bool = False) -> torch.Tensor:
+    """uv (T, N, 2) the view's samples in its pixels, coloured (T, N) bool -> () or, ``per_frame``, (T,):
+    :func:`losses.colour_term` of the video's chromaticity under them against their own."""
+    return losses.colour_term(sample_at(view.colour, uv).transpose(1, 2), view.sample_colour, coloured,
+                              per_frame=per_frame)
 
 
 def _unhidden(uv: torch.Tensor, z: torch.Tensor, density: float, tol: float) -> torch.Tensor:

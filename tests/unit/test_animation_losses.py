@@ -61,6 +61,11 @@ def test_per_frame_terms_tell_frames_apart_and_average_to_the_term():
     pred = tracks + torch.tensor([[[1.0, 0.0]], [[3.0, 0.0]]])
     frames = losses.track_term(pred, tracks, valid, per_frame=True)
     assert frames[1] > frames[0] and torch.isclose(frames.mean(), losses.track_term(pred, tracks, valid))
+    colours = torch.tensor([[0.3, 0.3, 0.4], [0.5, 0.2, 0.3], [0.2, 0.6, 0.2]])  # the samples' own, (N, 3)
+    seen = colours.expand(2, 3, 3).clone()
+    seen[1, 0] = torch.tensor([0.6, 0.2, 0.2])  # frame 1 shows another colour under sample 0
+    frames = losses.colour_term(seen, colours, valid, per_frame=True)
+    assert frames[0] < 1e-6 < frames[1] and torch.isclose(frames.mean(), losses.colour_term(seen, colours, valid))
 
 
 def test_silhouette_gradients_pull_samples_back():
@@ -88,6 +93,12 @@ def test_temporal_priors():
     assert abs(float(losses.rotation_smoothness(flip[:, None])) - theta ** 2) < 1e-5
     assert float(losses.rotation_acceleration(flip[:, None])) < 1e-10
     assert float(losses.rotation_acceleration(step[:2, None])) == 0.0  # two frames have no acceleration (not NaN)
+    glide = torch.arange(5.0)[:, None] * torch.tensor([0.1, 0.0, -0.05])  # a root at constant velocity
+    assert float(losses.translation_acceleration(glide)) < 1e-10 < float(losses.translation_smoothness(glide))
+    jump = torch.zeros(5, 3)
+    jump[2, 0] = 0.3  # a root that stays put but for one frame: accelerations 0.3, -0.6, 0.3 over 3 triples
+    assert abs(float(losses.translation_acceleration(jump)) - (0.09 + 0.36 + 0.09) / 3) < 1e-6
+    assert float(losses.translation_acceleration(jump[:2])) == 0.0
     x = torch.as_tensor(rng.normal(size=(3, 2)), dtype=torch.float32)
     assert float(losses.charbonnier(torch.zeros(3, 2), 1.0).abs().max()) == 0.0
     assert torch.all(losses.charbonnier(x, 1.0) <= x.norm(dim=-1))
