@@ -7,6 +7,16 @@ a tail tip) follows that leaf. On the GT skeletons of 17 Quaternius assets this 
 weights from 1.10 (that part bound to the leaf's parent) to 0.76. The root gets the vertices around the bones to
 its children; a one-joint rig gives every vertex weight 1.
 
+Detached joints: a joint outside the solid voxels and farther than ``detached`` x the longest side from the surface
+(a game rig's root on the floor between the feet, a control joint beside the body) gets no handle, so it drives no
+vertex; the handles of its children still do. In the Quaternius rigs such joints carry almost no artist weight:
+the 32 joints outside the solid in the validation packs' 19 rigs hold 0.04 of a mesh's vertices in all, where heat
+gave them 1.7 meshes' worth; all but 4 of them (0.009-0.013 away) sit 0.11-0.23 of the longest side away. Joints that do carry weight sit
+closer: tank roots 0.043-0.046 from their hull, the demo fish's root 0.053 from its thin body (22 % of its
+vertices). On the training packs, mean L1 0.556 without the rule; 0.532, 0.533, 0.533, 0.542 and 0.560 at 0.05,
+0.07, 0.08, 0.1 and 0.15; 0.07 is midway between the fish's root and the nearest weightless one (0.083). On the
+validation packs it takes L1 from 0.776 to 0.715. If every handle would be detached, all are kept.
+
 Visibility: a vertex sees a handle when the segment from the vertex to its closest handle point stays inside the
 solid voxels of :func:`services.skeleton.geometric.solid_voxels` (winding numbers, so holes, inner faces and
 overlapping parts do not block); the ``candidates`` nearest handles are tested, nearest first.
@@ -26,6 +36,7 @@ root.
 """
 from __future__ import annotations
 
+import igl
 import numpy as np
 import trimesh
 from scipy.sparse import coo_matrix, diags
@@ -181,13 +192,15 @@ def geometric_weights(
     min_weight: float = 1e-3,
     sharpness: float = 3.0,
     seed: int = 0,
+    detached: float | None = 0.07,
 ) -> np.ndarray:
     """(V, J) float32 skin weights for ``mesh`` (V vertices) and ``rig`` (J joints, same frame); rows sum to 1.
 
     ``method`` is "heat" (default) or "distance"; ``resolution`` is the visibility grid's cells along the longest
     side; ``candidates`` the nearest handles tested for visibility per vertex; ``sharpness`` is c in H = c / d^2
     (Pinocchio uses 1; 3 gave lower L1 and deformation error against 17 Quaternius and 2 Puppeteer-demo rigs);
-    ``seed`` drives the grid's surface sampling. See the module docstring.
+    ``seed`` drives the grid's surface sampling; ``detached`` is the distance from the surface, over the longest side,
+    beyond which a joint outside the solid gets no handle (None keeps every handle). See the module docstring.
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
@@ -207,6 +220,12 @@ def geometric_weights(
 
     starts, ends, column = _handles(rig)
     vox = solid_voxels(trimesh.Trimesh(V[keep], remap[F], process=False), resolution=resolution, seed=seed)
+    if vox is not None and detached is not None and len(Fw):
+        joints = np.asarray(rig.joints, dtype=np.float64)
+        gap = np.sqrt(igl.point_mesh_squared_distance(joints, Vw, Fw)[0]) > detached * vox.extent
+        off = np.isin(column, np.nonzero(gap & ~vox.contains(joints))[0])
+        if not off.all():
+            starts, ends, column = starts[~off], ends[~off], column[~off]
     if vox is None:
         dist = np.linalg.norm(_closest_on_segments(Vw, starts, ends) - Vw[:, None, :], axis=2)
         vis = np.ones_like(dist, dtype=bool)

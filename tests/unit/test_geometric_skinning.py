@@ -88,6 +88,23 @@ def test_geometric_skeleton_feet_follow_their_leg(animal):
         assert np.all(axis_distance(owners, a, b) < r + 0.05), f"{name} foot bound outside its leg"
 
 
+def rooted_at(rig: Rig, position) -> Rig:
+    """``rig`` under a new root joint at ``position`` (index 0), as game rigs root their body at the floor."""
+    joints = np.vstack([np.asarray(position, dtype=np.float32)[None], rig.joints])
+    parents = np.concatenate([[-1], np.where(rig.parents < 0, 0, rig.parents + 1)])
+    return Rig(joints, parents, ["root", *rig.names]).validate()
+
+
+def test_a_root_away_from_the_body_drives_nothing(animal):
+    # between the feet, 0.6 from the nearest leg: the artist rigs we measured give such a root no weight
+    floor = rooted_at(hand_rig()[0], (0.0, -1.41, 0.0))
+    assert geometric_weights(animal, floor).max(axis=0)[0] == 0.0
+    assert geometric_weights(animal, floor, detached=None).max(axis=0)[0] > 0.5
+    # just under the belly (0.02 below it) it stays a bone of the body
+    belly = rooted_at(hand_rig()[0], (0.0, -0.37, 0.0))
+    assert geometric_weights(animal, belly).max(axis=0)[0] > 0.5
+
+
 def test_one_joint_rig_gets_weight_one(animal):
     rig = Rig(np.zeros((1, 3)), np.array([-1]), ["root"])
     W = geometric_weights(animal, rig)
