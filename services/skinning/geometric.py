@@ -11,11 +11,11 @@ Detached joints: a joint outside the solid voxels and farther than ``detached`` 
 (a game rig's root on the floor between the feet, a control joint beside the body) gets no handle, so it drives no
 vertex; the handles of its children still do. In the Quaternius rigs such joints carry almost no artist weight:
 the 32 joints outside the solid in the validation packs' 19 rigs hold 0.04 of a mesh's vertices in all, where heat
-gave them 1.7 meshes' worth; all but 4 of them (0.009-0.013 away) sit 0.11-0.23 of the longest side away. Joints that do carry weight sit
-closer: tank roots 0.043-0.046 from their hull, the demo fish's root 0.053 from its thin body (22 % of its
-vertices). On the training packs, mean L1 0.556 without the rule; 0.532, 0.533, 0.533, 0.542 and 0.560 at 0.05,
-0.07, 0.08, 0.1 and 0.15; 0.07 is midway between the fish's root and the nearest weightless one (0.083). On the
-validation packs it takes L1 from 0.776 to 0.715. If every handle would be detached, all are kept.
+gave them 1.7 meshes' worth; all but 4 of them (0.009-0.013 away) sit 0.11-0.23 of the longest side away. Joints
+that do carry weight sit closer: tank roots 0.043-0.046 from their hull, the demo fish's root 0.053 from its thin
+body (22 % of its vertices). On the training packs, mean L1 0.556 without the rule; 0.532, 0.533, 0.533, 0.542 and
+0.560 at 0.05, 0.07, 0.08, 0.1 and 0.15; 0.07 is midway between the fish's root and the nearest weightless one
+(0.083). On the validation packs it takes L1 from 0.776 to 0.715. If every handle would be detached, all are kept.
 
 Visibility: a vertex sees a handle when the segment from the vertex to its closest handle point stays inside the
 solid voxels of :func:`services.skeleton.geometric.solid_voxels` (winding numbers, so holes, inner faces and
