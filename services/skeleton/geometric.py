@@ -11,6 +11,12 @@ Pipeline, in the mesh's own frame (``size`` = the longest bounding-box side):
    the skeleton; a branch that does not reach ``prune`` x size + ``protrude`` x the local radius beyond its anchor
    is a bump and is dropped. Each branch hangs from one cell, so the result is a tree per part whatever the
    topology (a handle, an arm touching the hip).
+   Thin ends are then cut: the run of nodes from each leaf whose inscribed radius is at most ``thin`` cells (a
+   part one or two cells thick: a fin, an antler, a flat sheet, and the boundary cell at the end of a limb), run
+   after run, so a fin's fan of branches goes whole. Artist rigs do not rig such parts (the fish packs: a spine of
+   6 joints) and place end joints inside the tip. On the 81 training rigs this takes CD-J2J from 11.11 to 9.68
+   (fish 12.85 -> 9.77, people 4.1-4.4 -> 4.0-4.2); a mesh thin all over (thickest point under 4 x ``thin``
+   cells) is left as it is.
    3-D thinning (``skimage.morphology.skeletonize``, Lee) is not used: it deletes parts whose cross-section is an
    even number of cells wide (scikit-image issue #3757; reproduced here with 4x4-cell bars and cubes).
 3. Joints: junctions, ends, the root, Ramer-Douglas-Peucker corners of every chain (tolerance ``corner`` x size) and
@@ -298,6 +304,30 @@ def _prune(adj: list[set[int]], alive: np.ndarray, graph: _SkeletonGraph, margin
                 alive[v] = False
 
 
+def _trim_thin(adj: list[set[int]], alive: np.ndarray, graph: _SkeletonGraph, thin: float) -> None:
+    """Cut, in place, the thin end of every branch: the run of nodes from a leaf up to the first junction or node of
+    radius above ``thin`` (world units), when that run is at least ``length`` long; repeated until none is cut, so
+    a thin subtree (a fin's fan of branches) goes run by run. A tree keeps at least one node."""
+    while True:
+        cut = False
+        for leaf in np.nonzero(alive)[0].tolist():
+            if len(adj[leaf]) != 1 or graph.radius[leaf] > thin:
+                continue
+            run, prev, cur = [leaf], leaf, next(iter(adj[leaf]))
+            while len(adj[cur]) == 2 and graph.radius[cur] <= thin:
+                run.append(cur)
+                prev, cur = cur, next(v for v in adj[cur] if v != prev)
+            if len(adj[cur]) == 1:
+                continue  # the whole tree is thin
+            adj[cur].discard(run[-1])
+            for v in run:
+                adj[v].clear()
+                alive[v] = False
+            cut = True
+        if not cut:
+            return
+
+
 def _root_node(adj: list[set[int]], alive: np.ndarray, graph: _SkeletonGraph, tie: float) -> int:
     """The junction of least eccentricity in the largest part (within ``tie``: thicker, then lower index); the
     chain centre if the part has no junction."""
@@ -455,6 +485,7 @@ def geometric_skeleton(
     corner: float = 0.02,
     bone_length: float = 0.1,
     min_bone: float = 0.025,
+    thin: float | None = 1.0,
 ) -> Rig:
     """A joint tree (weights None) for ``mesh``, in its own frame; see the module docstring for the method.
 
@@ -462,8 +493,9 @@ def geometric_skeleton(
     gets joints (smaller ones are skinned to the nearest bone); ``reach``: a branch claims the cells within ``reach``
     x local radius + 2 cells; ``tip``: extremities are the farthest cells within ``tip`` x size; ``protrude`` and
     ``prune``: a branch must reach ``prune`` x size + ``protrude`` x the anchor's radius; ``corner``,
-    ``bone_length``, ``min_bone``: fractions of size (see the module docstring). Names are ``root``, ``joint_1``, ...
-    in breadth-first order. Deterministic for a given ``seed`` (which only drives the surface sampling).
+    ``bone_length``, ``min_bone``: fractions of size; ``thin``: radius in cells of the thin ends that are cut (None
+    keeps them; see the module docstring). Names are ``root``, ``joint_1``, ... in breadth-first order.
+    Deterministic for a given ``seed`` (which only drives the surface sampling).
     """
     max_joints = max(1, int(max_joints))
     vox = solid_voxels(mesh, resolution=resolution, seed=seed)
@@ -477,6 +509,9 @@ def geometric_skeleton(
         adj = [set(s) for s in graph.adj]
         alive = np.ones(len(adj), dtype=bool)
         _prune(adj, alive, graph, margin)
+        if thin is not None and graph.radius.max() >= 4 * thin * vox.pitch:  # not on a mesh that is thin all over
+            _trim_thin(adj, alive, graph, thin * vox.pitch)
+            _prune(adj, alive, graph, margin)
         root = _root_node(adj, alive, graph, vox.pitch)
         for scale in (1.0, 1.3, 1.7, 2.2, 3.0):
             pos, bones, root_joint = _joint_tree(

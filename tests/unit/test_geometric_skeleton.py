@@ -1,5 +1,5 @@
 """Geometric (template-free) skeleton: a union of capsules shaped like a quadruped, degenerate inputs, a regression
-for the even-width thinning bug, several parts, the joint budget and determinism."""
+for the even-width thinning bug, thin parts, several parts, the joint budget and determinism."""
 import numpy as np
 import pytest
 import trimesh
@@ -114,6 +114,17 @@ def test_even_width_box_keeps_its_whole_axis():
     rig = geometric_skeleton(mesh).validate()
     span = np.ptp(rig.joints[:, 0])
     assert span > 1.6 and np.abs(rig.joints[:, 1:]).max() < 0.05
+
+
+def test_a_fin_on_a_thick_body_gets_no_branch():
+    # Artist rigs leave fins, antlers and other 1-2-cell-thick parts unrigged (fish: a spine of 6 joints).
+    fin = trimesh.creation.box([0.8, 0.6, 0.0])
+    fin.apply_translation([0.0, 0.55, 0.0])
+    fish = trimesh.util.concatenate([capsule((-1, 0, 0), (1, 0, 0), 0.3), fin])
+    assert geometric_skeleton(fish).joints[:, 1].max() < 0.3  # every joint inside the body
+    assert geometric_skeleton(fish, thin=None).joints[:, 1].max() > 0.6  # branches up the fin without the rule
+    plane = DEGENERATE["flat plane"]()  # a mesh thin all over keeps its medial axis
+    assert np.allclose(geometric_skeleton(plane).joints, geometric_skeleton(plane, thin=None).joints)
 
 
 def test_solid_voxels_fill_a_closed_shape_and_keep_a_sheet():
