@@ -13,7 +13,8 @@ def stop_groups(procs: list[subprocess.Popen], grace_s: float, sig: int = signal
     """Stop each live process, wait up to ``grace_s`` in all, then SIGKILL the groups left. SIGTERM goes to the
     leader only: a Celery worker then shuts down warm (its pool children finish or requeue their tasks; signalled
     directly they would die mid-task), `serve` stops its server processes and workers. Any other signal (SIGKILL)
-    goes to the whole group, so that no child is left running a task."""
+    goes to the whole group, so that no child is left running a task. Returns once no live process is left in
+    the groups (or 5 s after the SIGKILL)."""
     for p in procs:
         if p.poll() is None:
             if sig == signal.SIGTERM:
@@ -31,6 +32,10 @@ def stop_groups(procs: list[subprocess.Popen], grace_s: float, sig: int = signal
         except ProcessLookupError:
             pass
         p.wait()
+        # SIGKILL lands asynchronously: on a loaded machine a member still ran for a moment after killpg returned
+        killed_by = time.monotonic() + 5.0
+        while group_members(p.pid) and time.monotonic() < killed_by:
+            time.sleep(0.01)
 
 
 def group_members(pgid: int) -> list[int]:
