@@ -15,8 +15,8 @@ Pipeline, in the mesh's own frame (``size`` = the longest bounding-box side):
    part one or two cells thick: a fin, an antler, a flat sheet, and the boundary cell at the end of a limb), run
    after run, so a fin's fan of branches goes whole. Artist rigs do not rig such parts (the fish packs: a spine of
    6 joints) and place end joints inside the tip. On the 81 training rigs this takes CD-J2J from 11.11 to 9.68
-   (fish 12.85 -> 9.77, people 4.1-4.4 -> 4.0-4.2); a mesh thin all over (thickest point under 4 x ``thin``
-   cells) is left as it is.
+   (fish 12.85 -> 9.77, people 4.1-4.4 -> 4.0-4.2), on the 19 validation rigs from 6.21 to 5.75; a mesh thin all
+   over (thickest point under 4 x ``thin`` cells) is left as it is.
    3-D thinning (``skimage.morphology.skeletonize``, Lee) is not used: it deletes parts whose cross-section is an
    even number of cells wide (scikit-image issue #3757; reproduced here with 4x4-cell bars and cubes).
 3. Joints: junctions, ends, the root, Ramer-Douglas-Peucker corners of every chain (tolerance ``corner`` x size) and
@@ -306,8 +306,8 @@ def _prune(adj: list[set[int]], alive: np.ndarray, graph: _SkeletonGraph, margin
 
 def _trim_thin(adj: list[set[int]], alive: np.ndarray, graph: _SkeletonGraph, thin: float) -> None:
     """Cut, in place, the thin end of every branch: the run of nodes from a leaf up to the first junction or node of
-    radius above ``thin`` (world units), when that run is at least ``length`` long; repeated until none is cut, so
-    a thin subtree (a fin's fan of branches) goes run by run. A tree keeps at least one node."""
+    radius above ``thin`` (world units); repeated until none is cut, so a thin subtree (a fin's fan of branches)
+    goes run by run. A tree that is one thin chain is kept."""
     while True:
         cut = False
         for leaf in np.nonzero(alive)[0].tolist():
