@@ -17,6 +17,14 @@ body (22 % of its vertices). On the training packs, mean L1 0.556 without the ru
 0.560 at 0.05, 0.07, 0.08, 0.1 and 0.15; 0.07 is midway between the fish's root and the nearest weightless one
 (0.083). On the validation packs it takes L1 from 0.776 to 0.715. If every handle would be detached, all are kept.
 
+Rigid parts: a face-connected part of the welded mesh (an eye, a button, an armour plate, a robot's limb) that
+holds at most half of its vertices and whose weight sum is at least ``rigid`` (0.8) in one column is bound wholly to
+that column, so it moves as one piece instead of bending where heat spread it over the next bone. The Quaternius
+artists bind most separate parts rigidly (1,577 of the 2,038 parts of their training and validation packs). Mean
+L1 without the rule and at 0.9, 0.8 and 0.7: training packs 0.5327, 0.5322, 0.5308, 0.5339 (0.8 picked here: below
+it fish fins and clothing, which the artists blend, lose); validation 0.7152, 0.7147, 0.7084, 0.7067; demos 0.6477,
+0.6477, 0.6475, 0.6326.
+
 Visibility: a vertex sees a handle when the segment from the vertex to its closest handle point stays inside the
 solid voxels of :func:`services.skeleton.geometric.solid_voxels` (winding numbers, so holes, inner faces and
 overlapping parts do not block); the ``candidates`` nearest handles are tested, nearest first.
@@ -182,6 +190,23 @@ def _distance(dist, vis, column, J) -> np.ndarray:
     return W
 
 
+def _rigid_parts(W: np.ndarray, F: np.ndarray, share: float) -> np.ndarray:
+    """(U, J) weights, (F, 3) faces -> the weights with each part of at most U / 2 vertices whose weight sum is at
+    least ``share`` in one column bound wholly (one-hot) to that column."""
+    U = len(W)
+    A = coo_matrix((np.ones(F.size), (F.ravel(), np.roll(F, 1, axis=1).ravel())), shape=(U, U))
+    n, part = connected_components(A, directed=False)
+    mass = np.zeros((n, W.shape[1]))
+    np.add.at(mass, part, W)
+    top = mass.argmax(axis=1)
+    rigid = (mass.max(axis=1) >= share * mass.sum(axis=1)) & (np.bincount(part, minlength=n) <= U / 2)
+    rows = rigid[part]
+    W = W.copy()
+    W[rows] = 0.0
+    W[np.nonzero(rows)[0], top[part[rows]]] = 1.0
+    return W
+
+
 def geometric_weights(
     mesh: trimesh.Trimesh,
     rig: Rig,
@@ -193,6 +218,7 @@ def geometric_weights(
     sharpness: float = 3.0,
     seed: int = 0,
     detached: float | None = 0.07,
+    rigid: float | None = 0.8,
 ) -> np.ndarray:
     """(V, J) float32 skin weights for ``mesh`` (V vertices) and ``rig`` (J joints, same frame); rows sum to 1.
 
@@ -200,7 +226,8 @@ def geometric_weights(
     side; ``candidates`` the nearest handles tested for visibility per vertex; ``sharpness`` is c in H = c / d^2
     (Pinocchio uses 1; 3 gave lower L1 and deformation error against 17 Quaternius and 2 Puppeteer-demo rigs);
     ``seed`` drives the grid's surface sampling; ``detached`` is the distance from the surface, over the longest side,
-    beyond which a joint outside the solid gets no handle (None keeps every handle). See the module docstring.
+    beyond which a joint outside the solid gets no handle (None keeps every handle); ``rigid`` the share of one column
+    above which a separate part is bound wholly to it (None: never). See the module docstring.
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
@@ -240,5 +267,8 @@ def geometric_weights(
             W = None  # a singular or too large factorisation: the distance blend below still answers
     if W is None or not np.all(np.isfinite(W)):
         W = _distance(dist, vis, column, J)
-    out[keep] = _finish(W, fallback, min_weight)[inverse]
+    W = _finish(W, fallback, min_weight)
+    if rigid is not None and len(Fw):
+        W = _rigid_parts(W, Fw, rigid)
+    out[keep] = W[inverse]
     return out

@@ -127,6 +127,24 @@ def test_separate_components_and_odd_vertices():
     assert W[nb].sum() == 1.0 and W[-1, 0] == 1.0  # unreferenced: nearest handle; non-finite: root
 
 
+def test_a_separate_plate_moves_rigidly_with_its_bone():
+    # a plate on a bending body, over the end of bone a -> b and a little past joint b: heat gives it 18 % of
+    # column b; as a part of its own held 82 % by column a, it follows a alone, while the body still blends
+    body = capsule((0, 0, 0), (2, 0, 0), 0.15)
+    plate = trimesh.creation.box((0.6, 0.1, 0.12)).subdivide().subdivide().subdivide()
+    plate.apply_translation((0.75, 0.09, 0.01))  # no vertex shared with the body, so it stays a part of its own
+    mesh = trimesh.util.concatenate([body, plate])
+    rig = Rig(np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0]]), np.array([-1, 0, 1]), ["a", "b", "c"])
+    nb = len(body.vertices)
+    W = geometric_weights(mesh, rig)
+    assert np.all(W[nb:, 0] == 1.0)
+    assert W[:nb].max(axis=1).min() < 0.7  # the body is more than half the mesh: never made rigid
+    loose = geometric_weights(mesh, rig, rigid=None)
+    assert loose[nb:, 1].max() > 0.3
+    assert np.array_equal(loose[:nb], W[:nb])
+    assert np.array_equal(geometric_weights(mesh, rig, rigid=0.9)[nb:], loose[nb:])  # 82 % is under 0.9
+
+
 def test_non_manifold_fan_and_point_cloud():
     # three triangles on one edge: not manifold
     corners = [[0, 0, 0], [1, 0, 0], [0.5, 1, 0], [0.5, -1, 0], [0.5, 0, 1]]
