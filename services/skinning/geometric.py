@@ -123,6 +123,12 @@ def _weld(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndar
     return V[first], faces[ok], inverse
 
 
+def _parts(U: int, F: np.ndarray) -> np.ndarray:
+    """(U,) label of each of U vertices' face-connected part under faces F (F, 3); a vertex in no face is a part."""
+    A = coo_matrix((np.ones(F.size), (F.ravel(), np.roll(F, 1, axis=1).ravel())), shape=(U, U))
+    return connected_components(A, directed=False)[1]
+
+
 def _laplacian(V: np.ndarray, F: np.ndarray) -> tuple:
     """Clamped-cotangent Laplacian (U, U) (positive semi-definite) and (U,) barycentric vertex areas."""
     U = len(V)
@@ -140,7 +146,7 @@ def _laplacian(V: np.ndarray, F: np.ndarray) -> tuple:
     W = coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(U, U)).tocsr()
     L = diags(np.asarray(W.sum(axis=1)).ravel()) - W
     mass = np.bincount(F.ravel(), np.repeat(area / 3.0, 3), minlength=U)
-    return L.tocsc(), mass, W
+    return L.tocsc(), mass
 
 
 def _column_indicator(dist: np.ndarray, allowed: np.ndarray, column: np.ndarray, J: int):
@@ -163,12 +169,12 @@ def _finish(W: np.ndarray, fallback: np.ndarray, min_weight: float) -> np.ndarra
     return W / W.sum(axis=1, keepdims=True)
 
 
-def _heat(Vw, Fw, dist, vis, column, J, sharpness) -> np.ndarray:
-    """Heat-diffusion weights on the welded mesh: (U, H) distances and visibility -> (U, J)."""
-    L, mass, adjacency = _laplacian(Vw, Fw)
+def _heat(Vw, Fw, part, dist, vis, column, J, sharpness) -> np.ndarray:
+    """Heat-diffusion weights on the welded mesh: (U,) parts (:func:`_parts`), (U, H) distances and visibility ->
+    (U, J)."""
+    L, mass = _laplacian(Vw, Fw)
     P, dmin = _column_indicator(dist, vis, column, J)
     seen = np.isfinite(dmin)
-    _, part = connected_components(adjacency, directed=False)
     blind = ~np.isin(part, np.unique(part[seen])) | (mass <= 0)
     P_any, d_any = _column_indicator(dist, np.ones_like(vis), column, J)
     P[blind], dmin[blind], seen = P_any[blind], d_any[blind], seen | blind
@@ -190,12 +196,10 @@ def _distance(dist, vis, column, J) -> np.ndarray:
     return W
 
 
-def _rigid_parts(W: np.ndarray, F: np.ndarray, share: float) -> np.ndarray:
-    """(U, J) weights, (F, 3) faces -> the weights with each part of at most U / 2 vertices whose weight sum is at
-    least ``share`` in one column bound wholly (one-hot) to that column."""
-    U = len(W)
-    A = coo_matrix((np.ones(F.size), (F.ravel(), np.roll(F, 1, axis=1).ravel())), shape=(U, U))
-    n, part = connected_components(A, directed=False)
+def _rigid_parts(W: np.ndarray, part: np.ndarray, share: float) -> np.ndarray:
+    """(U, J) weights, (U,) parts (:func:`_parts`) -> the weights with each part of at most U / 2 vertices whose
+    weight sum is at least ``share`` in one column bound wholly (one-hot) to that column."""
+    U, n = len(W), int(part.max()) + 1
     mass = np.zeros((n, W.shape[1]))
     np.add.at(mass, part, W)
     top = mass.argmax(axis=1)
@@ -259,16 +263,17 @@ def geometric_weights(
     else:
         dist, vis = _nearest_visible(vox, Vw, starts, ends, candidates, every=method == "distance")
     fallback, _ = _column_indicator(dist, np.ones_like(vis), column, J)
+    part = _parts(len(Vw), Fw)  # one labelling for the heat solve's blind parts and the rigid-part rule
     W = None
     if method == "heat" and len(Fw):
         try:
-            W = _heat(Vw, Fw, dist, vis, column, J, sharpness)
+            W = _heat(Vw, Fw, part, dist, vis, column, J, sharpness)
         except (RuntimeError, MemoryError):
             W = None  # a singular or too large factorisation: the distance blend below still answers
     if W is None or not np.all(np.isfinite(W)):
         W = _distance(dist, vis, column, J)
     W = _finish(W, fallback, min_weight)
     if rigid is not None and len(Fw):
-        W = _rigid_parts(W, Fw, rigid)
+        W = _rigid_parts(W, part, rigid)
     out[keep] = W[inverse]
     return out
