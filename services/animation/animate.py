@@ -16,7 +16,8 @@ import torch
 from services.animation import raster
 from services.animation.camera import Camera, from_preset
 from services.animation.camera_fit import choose_preset, refine
-from services.animation.deform import SurfacePoints, joint_transforms, max_influences, pose_mesh, sample_faces, skin
+from services.animation.deform import (SurfacePoints, joint_transforms, max_influences, pose_mesh, sample_faces_evenly,
+                                      skin)
 from services.animation.metrics import iou
 from services.animation.observe import ObserveConfig, observe
 from services.animation.optimize import Cancelled, Config, optimize
@@ -134,7 +135,11 @@ def _animate(mesh, rig: Rig, video_path, camera: str, fps: float, max_seconds: f
         t0 = lap("depth", t0)
 
     rng = np.random.default_rng(config.optimize.seed)
-    face, bary = sample_faces(V, faces, config.samples, rng)
+    # farthest-point order, not uniform samples. 9-clip bench, seeds 0 / 1 / 2 on one machine: joint error 1.83 /
+    # 2.24 / 1.90 to 1.92 / 1.90 / 2.02 % (mean 1.99 to 1.95), IoU 0.965 / 0.961 / 0.964 to 0.967 in each. The fish no
+    # longer depend on the seed (Tuna 0.82-1.63 to 0.63-0.70, Shark 1.37-1.72 to 0.77-0.79); the Horse (1.72-2.00 to
+    # 2.02-2.33) and the Character (3.60-5.26 to 4.51-5.76) are worse
+    face, bary = sample_faces_evenly(V, faces, config.samples, rng)
     samples = SurfacePoints.on_faces(V, faces, weights, face, bary, k)
     quats, root, fit = optimize(joints, rig.parents.tolist(), samples, track_points, obs, config.optimize,
                                 progress=lambda p: tick(15.0 + 0.8 * p), should_cancel=should_cancel)

@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as F
 
 from services.rig.kinematics import forward_kinematics, quat_to_matrix, skinning_transforms
+from services.skeleton.shape_encoder import farthest_point_indices
 
 
 @dataclass
@@ -66,6 +67,19 @@ def sample_faces(vertices: np.ndarray, faces: np.ndarray, n: int,
     s = np.sqrt(r1)
     bary = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
     return face.astype(np.int64), bary
+
+
+def sample_faces_evenly(vertices: np.ndarray, faces: np.ndarray, n: int, rng: np.random.Generator,
+                        oversample: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """n surface samples in farthest-point order: (face (n,) int64, bary (n, 3) float64), picked from
+    ``oversample`` x n area-weighted uniform ones (:func:`sample_faces`) by
+    :func:`services.skeleton.shape_encoder.farthest_point_indices`, so that every prefix covers the surface
+    evenly: the optimiser's coarse stages use the first samples only. Uniform samples clump and leave gaps that
+    change with the seed, and the silhouette terms with them."""
+    face, bary = sample_faces(vertices, faces, oversample * n, rng)
+    points = np.einsum("nc,ncd->nd", bary, np.asarray(vertices, dtype=np.float64)[faces[face]])
+    keep = farthest_point_indices(torch.as_tensor(points, dtype=torch.float32)[None], n)[0].numpy()
+    return face[keep], bary[keep]
 
 
 def joint_transforms(joints: torch.Tensor, parents: list[int], quaternions: torch.Tensor,

@@ -85,11 +85,12 @@ def farthest_point_indices(points: torch.Tensor, k: int) -> torch.Tensor:
     idx = torch.empty(B, k, dtype=torch.long, device=points.device)
     rows = torch.arange(B, device=points.device)
     dist = (points - points.mean(dim=1, keepdim=True)).square().sum(-1)  # (B, N)
+    x, y, z = points.unbind(-1)  # (B, N) each: three flat passes, ~5x faster than a sum over a last dim of 3
     for i in range(k):
-        idx[:, i] = dist.argmax(dim=1)
-        picked = points[rows, idx[:, i]]  # (B, 3)
-        d = (points - picked[:, None]).square().sum(-1)
-        dist = d if i == 0 else torch.minimum(dist, d)
+        j = dist.argmax(dim=1)
+        idx[:, i] = j
+        d = (x - x[rows, j, None]).square_() + (y - y[rows, j, None]).square_() + (z - z[rows, j, None]).square_()
+        dist = d if i == 0 else torch.minimum(dist, d, out=dist)
     return idx
 
 
