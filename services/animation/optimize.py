@@ -90,7 +90,8 @@ class Weights:
 class Config:
     """The schedule: coarse-to-fine ``stages``, each with its own AdamW (``warmup`` steps from ``min_lr`` to the
     stage's lr, then linear decay to ``min_lr``), gradient clipping at ``clip``, and the paper's reset to the best
-    state when the loss exceeds ``blowup`` times the best or has not improved for ``patience`` steps."""
+    state when the loss exceeds ``blowup`` times the best or has not improved for ``patience`` steps, after which
+    the stage goes on at ``reset_lr_decay`` times its lr."""
 
     # the 256-px stage (and filled mask holes) took the 9-clip bench from 3.98 to 3.47 % joint error, IoU 0.941 to
     # 0.950; weaker temporal priors (x0.1 in the first stage, x0.3 after) from 3.40 to 3.14 %, IoU 0.951 to 0.955: early
@@ -106,6 +107,13 @@ class Config:
     clip: float = 1.0
     patience: int = 40
     blowup: float = 2.0
+    # each reset multiplies the stage's lr by this. A fresh AdamW's first steps move every unknown by about the lr
+    # whatever its gradient, which from a fitted pose can double the loss within three steps (the Horse's middle
+    # stage: 1.47 to 3.05); with the lr kept, the reset retraced that path every few steps and the stage never left
+    # its start (22 resets in 100 iterations; the stitched first stage 18). 9-clip bench, seeds 0 / 1 / 2, against
+    # 1.0: 1.92 / 1.90 / 2.02 to 1.89 / 1.88 / 1.90 % joint error (Horse 2.02 / 2.09 / 2.33 to 2.02 / 2.04 / 1.94,
+    # Tuna 0.70 / 0.63 / 0.65 to 0.56 / 0.64 / 0.56, Character 4.51 / 4.53 / 5.76 to 4.40 / 4.34 / 5.23), IoU 0.967
+    reset_lr_decay: float = 0.5
     translation_lr_scale: float = 1.0
     coverage_refresh: int = 4  # iterations between re-assignments of uncovered mask-edge pixels to samples
     depth_tolerance: float = 0.1  # depth slack of the flow term's visibility test (longest side of the mesh: 1)
@@ -280,11 +288,11 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
             return opt, base
 
         opt, base = make_opt()
-        best, best_state, since_best, k = math.inf, None, 0, 0
+        best, best_state, since_best, k, decay = math.inf, None, 0, 0, 1.0
         for it in range(stage.iterations):
             if should_cancel is not None and should_cancel():
                 raise Cancelled("cancelled")
-            f = _lr_factor(k, stage.iterations, config.warmup, config.min_lr / stage.lr)
+            f = _lr_factor(k, stage.iterations, config.warmup, config.min_lr / stage.lr) * decay
             for g, b in zip(opt.param_groups, base):
                 g["lr"] = b * f
             opt.zero_grad(set_to_none=True)
@@ -302,7 +310,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
                     q.copy_(best_state[0])
                     tr.copy_(best_state[1])
                 opt, base = make_opt()
-                since_best, k = 0, 0
+                since_best, k, decay = 0, 0, decay * config.reset_lr_decay
                 continue
             opt.step()
             with torch.no_grad():

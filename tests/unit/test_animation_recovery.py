@@ -56,6 +56,16 @@ def test_turned_starts_recover_a_turn_out_of_the_image_plane():
     assert errors[3] < 6.0  # and 4.6 % with the turned starts
 
 
+def test_a_stage_whose_lr_blows_up_still_fits_after_its_resets():
+    """At 30x the first stage's lr every step from the rest pose blows up; the best-state reset lowers the lr each
+    time, so the stage still moves off its start (kept at one lr, it reset back to the rest pose every time)."""
+    config = AnimateConfig(work_side=256, samples=800, optimize=Config(
+        stages=(Stage(64, 800, 100, 1.0),), starts=((),), stitch=0))
+    r = run_case(tube_case(seconds=1.0), size=256, config=config)
+    assert r["iou"] > 0.8  # measured 0.90; 0.47 with reset_lr_decay=1
+    assert r["joint_error_pct"] < 13.0  # measured 9.4 %; 16.3 % with reset_lr_decay=1
+
+
 def test_progress_and_cancellation(tmp_path):
     case = tube_case(seconds=1.0)
     write_video(tmp_path / "clip.mp4", render_case(case, 256), case.motion.fps)
