@@ -102,7 +102,10 @@ class Config:
     stages: tuple[Stage, ...] = (Stage(64, 1200, 60, 3e-2, priors=0.1), Stage(128, 2400, 100, 1e-2, priors=0.3),
                                  Stage(256, 4800, 100, 5e-3, priors=0.3))
     weights: Weights = field(default_factory=Weights)
-    warmup: int = 10
+    # the same AdamW first steps: warmed up over 20 steps instead of 10, 9-clip bench, seeds 0 / 1 / 2: 1.89 / 1.88 /
+    # 1.90 to 1.81 / 1.90 / 1.88 % joint error (Enemy_Flying 4.44 / 4.44 / 4.17 to 4.19 / 4.11 / 4.09, Tuna 0.56 /
+    # 0.64 / 0.56 to 0.55 / 0.46 / 0.54; Horse 2.02 / 2.04 / 1.94 to 1.94 / 2.14 / 2.00), IoU 0.967 to 0.969
+    warmup: int = 20
     min_lr: float = 1e-5
     clip: float = 1.0
     patience: int = 40

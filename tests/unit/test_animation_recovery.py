@@ -62,8 +62,8 @@ def test_a_stage_whose_lr_blows_up_still_fits_after_its_resets():
     config = AnimateConfig(work_side=256, samples=800, optimize=Config(
         stages=(Stage(64, 800, 100, 1.0),), starts=((),), stitch=0))
     r = run_case(tube_case(seconds=1.0), size=256, config=config)
-    assert r["iou"] > 0.8  # measured 0.90; 0.47 with reset_lr_decay=1
-    assert r["joint_error_pct"] < 13.0  # measured 9.4 %; 16.3 % with reset_lr_decay=1
+    assert r["iou"] > 0.8  # measured 0.89; 0.50 with reset_lr_decay=1
+    assert r["joint_error_pct"] < 13.0  # measured 9.7 %; 64 % with reset_lr_decay=1
 
 
 def test_progress_and_cancellation(tmp_path):
