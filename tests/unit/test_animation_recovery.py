@@ -57,8 +57,8 @@ def test_turned_starts_recover_a_turn_out_of_the_image_plane():
 
 
 def test_a_stage_whose_lr_blows_up_still_fits_after_its_resets():
-    """At 30x the first stage's lr every step from the rest pose blows up; the best-state reset lowers the lr each
-    time, so the stage still moves off its start (kept at one lr, it reset back to the rest pose every time)."""
+    """At 30x the first stage's lr the steps blow the loss up and the best-state reset fires; each reset lowers the
+    lr, so the stage still fits the tube (kept at one lr, the stage ended far off)."""
     config = AnimateConfig(work_side=256, samples=800, optimize=Config(
         stages=(Stage(64, 800, 100, 1.0),), starts=((),), stitch=0))
     r = run_case(tube_case(seconds=1.0), size=256, config=config)
