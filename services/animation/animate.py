@@ -16,14 +16,14 @@ import torch
 from services.animation import raster
 from services.animation.camera import Camera, from_preset
 from services.animation.camera_fit import choose_preset, refine
-from services.animation.deform import (SurfacePoints, joint_transforms, max_influences, pose_mesh, sample_faces_evenly,
-                                      skin)
+from services.animation.deform import SurfacePoints, joint_transforms, max_influences, pose_mesh, skin
 from services.animation.metrics import iou
 from services.animation.observe import ObserveConfig, observe
 from services.animation.optimize import Cancelled, Config, optimize
 from services.animation.render import preset_of
 from services.animation.video import VideoError, read_clip
 from services.assets.cameras import PRESETS, camera_frame
+from services.geometry.surface_samples import sample_faces_evenly
 from services.rig.motion import Motion
 from services.rig.rig import Rig
 

@@ -12,8 +12,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from services.geometry.surface_samples import face_points
 from services.rig.kinematics import forward_kinematics, quat_to_matrix, skinning_transforms
-from services.skeleton.shape_encoder import farthest_point_indices
 
 
 @dataclass
@@ -32,10 +32,7 @@ class SurfacePoints:
     def on_faces(cls, vertices: np.ndarray, faces: np.ndarray, weights: np.ndarray, face: np.ndarray,
                  bary: np.ndarray, k: int = 4) -> "SurfacePoints":
         """vertices (V, 3), faces (F, 3), weights (V, J), face (N,) indices, bary (N, 3) -> N points."""
-        corners = faces[face]  # (N, 3)
-        rest = np.einsum("nc,ncd->nd", bary, vertices[corners])
-        w = np.einsum("nc,ncj->nj", bary, weights[corners])
-        return cls._build(rest, w, k)
+        return cls._build(face_points(vertices, faces, face, bary), face_points(weights, faces, face, bary), k)
 
     @classmethod
     def at_vertices(cls, vertices: np.ndarray, weights: np.ndarray, index: np.ndarray, k: int = 4) -> "SurfacePoints":
@@ -55,31 +52,6 @@ class SurfacePoints:
 def max_influences(weights: np.ndarray, tol: float = 1e-6) -> int:
     """Largest number of non-zero weights on one vertex of weights (V, J)."""
     return int((weights > tol).sum(axis=1).max())
-
-
-def sample_faces(vertices: np.ndarray, faces: np.ndarray, n: int,
-                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Area-weighted uniform samples on the surface: (face (n,) int64, bary (n, 3) float64)."""
-    tri = vertices[faces]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    face = rng.choice(len(faces), size=n, p=area / area.sum())
-    r1, r2 = rng.random(n), rng.random(n)
-    s = np.sqrt(r1)
-    bary = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
-    return face.astype(np.int64), bary
-
-
-def sample_faces_evenly(vertices: np.ndarray, faces: np.ndarray, n: int, rng: np.random.Generator,
-                        oversample: int = 4) -> tuple[np.ndarray, np.ndarray]:
-    """n surface samples in farthest-point order: (face (n,) int64, bary (n, 3) float64), picked from
-    ``oversample`` x n area-weighted uniform ones (:func:`sample_faces`) by
-    :func:`services.skeleton.shape_encoder.farthest_point_indices`, so that every prefix covers the surface
-    evenly: the optimiser's coarse stages use the first samples only. Uniform samples clump and leave gaps that
-    change with the seed, and the silhouette terms with them."""
-    face, bary = sample_faces(vertices, faces, oversample * n, rng)
-    points = np.einsum("nc,ncd->nd", bary, np.asarray(vertices, dtype=np.float64)[faces[face]])
-    keep = farthest_point_indices(torch.as_tensor(points, dtype=torch.float32)[None], n)[0].numpy()
-    return face[keep], bary[keep]
 
 
 def joint_transforms(joints: torch.Tensor, parents: list[int], quaternions: torch.Tensor,

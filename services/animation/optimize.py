@@ -170,8 +170,8 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
              should_cancel: Callable[[], bool] | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
     """Fit the motion. joints (J, 3) rest positions in the camera's world frame; samples: surface samples for the
     silhouette, in an order whose every prefix spreads over the surface (random, or the farthest-point order of
-    :func:`.deform.sample_faces_evenly`): stage s uses the first ``samples``; track_points: the N tracked surface
-    points.
+    :func:`services.geometry.surface_samples.sample_faces_evenly`): stage s uses the first ``samples``;
+    track_points: the N tracked surface points.
 
     The first stage runs from each of ``config.starts`` (see :func:`_root_starts`) and the rest continue from the
     one that ended with the lowest loss. Returns (quaternions (T, J, 4) xyzw local, root_translation (T, 3),

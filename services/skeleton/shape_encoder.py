@@ -40,6 +40,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from services.geometry.surface_samples import farthest_point_indices
+
 
 @dataclass
 class ShapeEncoderConfig:
@@ -76,22 +78,6 @@ def to_encoder_frame(xyz: torch.Tensor, max_abs: float = 0.9995) -> torch.Tensor
     center = (lo + hi) / 2
     extent = (hi - center).amax(dim=-1, keepdim=True).clamp_min(1e-12)
     return (xyz - center) * (max_abs / extent)
-
-
-def farthest_point_indices(points: torch.Tensor, k: int) -> torch.Tensor:
-    """(B, N, 3) -> (B, k) int64 indices of a farthest-point sample, deterministic: it starts at the point farthest
-    from the cloud's centroid (k <= N)."""
-    B, N, _ = points.shape
-    idx = torch.empty(B, k, dtype=torch.long, device=points.device)
-    rows = torch.arange(B, device=points.device)
-    dist = (points - points.mean(dim=1, keepdim=True)).square().sum(-1)  # (B, N)
-    x, y, z = points.unbind(-1)  # (B, N) each: three flat passes, ~5x faster than a sum over a last dim of 3
-    for i in range(k):
-        j = dist.argmax(dim=1)
-        idx[:, i] = j
-        d = (x - x[rows, j, None]).square_() + (y - y[rows, j, None]).square_() + (z - z[rows, j, None]).square_()
-        dist = d if i == 0 else torch.minimum(dist, d, out=dist)
-    return idx
 
 
 class FourierEmbedder(nn.Module):
@@ -217,8 +203,8 @@ class ShapeEncoder(nn.Module):
                        anchors: torch.Tensor | None = None) -> torch.Tensor:
         """(B, N, 3), (B, N, 3) -> (B, 1 + num_latents, width): cross block, self blocks, ``ln_post`` (Michelangelo's
         ``encode_latents``: row 0 = CLS, rows 1.. = latents before the KL bottleneck). ``anchors`` (B, num_latents)
-        int64: the points the latent queries start from (``point_queries``); by default
-        :func:`farthest_point_indices` of ``points``."""
+        int64: the points the latent queries start from (``point_queries``); by default a
+        farthest-point sample of ``points`` (:func:`services.geometry.surface_samples.farthest_point_indices`)."""
         if points.dim() == 2:
             points = points[None]
             normals = None if normals is None else normals[None]

@@ -44,10 +44,11 @@ from scipy.spatial import cKDTree
 
 from services.data.augment import random_local_rotations
 from services.data.shards import read_shard
+from services.geometry.surface_samples import farthest_point_indices
 from services.rig.kinematics import pose_vertices
 from services.skeleton.model import SkeletonModel, SkeletonModelConfig
 from services.skeleton.ordering import build_sequence, canonicalize, random_group_order, shuffle_probability
-from services.skeleton.shape_encoder import farthest_point_indices, to_encoder_frame
+from services.skeleton.shape_encoder import to_encoder_frame
 from services.skeleton.tokenizer import N_BINS, OFFSET, PAD
 
 

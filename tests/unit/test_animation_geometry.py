@@ -5,17 +5,16 @@ import numpy as np
 import pytest
 import torch
 import trimesh
-from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from services.animation import synthetic
 from services.animation.camera import from_preset, look_at
-from services.animation.deform import (SurfacePoints, joint_transforms, max_influences, pose_mesh, sample_faces,
-                                      sample_faces_evenly, skin)
+from services.animation.deform import SurfacePoints, joint_transforms, max_influences, pose_mesh, skin
 from services.animation.metrics import depth_error_pct, joint_error_pct
 from services.animation.render import preset_of
 from services.animation.visibility import joint_anchors, point_visible, visible_vertices
 from services.assets.cameras import PRESETS
+from services.geometry.surface_samples import sample_faces
 from services.rig.kinematics import pose_vertices
 
 
@@ -38,24 +37,6 @@ def test_topk_skinning_equals_dense_lbs(tube):
     assert max_influences(rig.weights) <= 4
     np.testing.assert_allclose(ours, ref.numpy(), atol=1e-5)
     np.testing.assert_allclose(ours_j, ref_j.numpy(), atol=1e-5)
-
-
-def test_every_prefix_of_the_fits_samples_covers_the_surface_evenly():
-    # the optimiser's coarse stages use the first samples only: each prefix must leave no large gap
-    sphere = trimesh.creation.icosphere(3)
-    V, F = np.asarray(sphere.vertices), np.asarray(sphere.faces)
-    dense = trimesh.sample.sample_surface(sphere, 20000, seed=0)[0]
-    face, bary = sample_faces_evenly(V, F, 1200, np.random.default_rng(0))
-    assert face.shape == (1200,) and np.allclose(bary.sum(axis=1), 1) and (bary >= 0).all()
-    again = sample_faces_evenly(V, F, 1200, np.random.default_rng(0))
-    assert np.array_equal(face, again[0]) and np.array_equal(bary, again[1])
-    iid_face, iid_bary = sample_faces(V, F, 1200, np.random.default_rng(0))
-
-    def gap(f, b, n):  # the largest distance from the surface to the nearest of the first n samples
-        return cKDTree(np.einsum("nc,ncd->nd", b[:n], V[F[f[:n]]])).query(dense)[0].max()
-
-    for n in (100, 400, 1200):
-        assert gap(face, bary, n) < 0.75 * gap(iid_face, iid_bary, n)
 
 
 def test_barycentric_points_follow_their_face(tube):

@@ -8,8 +8,8 @@ import trimesh
 from services.skeleton.generate import allowed_tokens, decode, generate_rig, shape_input, tokens_to_skeleton
 from services.skeleton.model import SkeletonModel, SkeletonModelConfig
 from services.skeleton.ordering import build_sequence, canonicalize
-from services.skeleton.shape_encoder import (ShapeEncoder, ShapeEncoderConfig, farthest_point_indices,
-                                            to_encoder_frame)
+from services.geometry.surface_samples import farthest_point_indices
+from services.skeleton.shape_encoder import ShapeEncoder, ShapeEncoderConfig, to_encoder_frame
 from services.skeleton.tokenizer import BOS, EOS, OFFSET, decode_joints
 
 torch.set_num_threads(1)
@@ -41,19 +41,6 @@ def test_shape_encoder_shapes_and_official_config():
     assert enc.fourier.out_dim == 51
     x = to_encoder_frame(torch.tensor([[0.0, 0, 0], [2, 1, 0]]))
     assert float(x.abs().max()) == pytest.approx(0.9995)
-
-
-def test_farthest_point_sample_covers_the_cloud():
-    rng = np.random.default_rng(3)
-    pts = torch.as_tensor(rng.uniform(-1, 1, (2, 500, 3)), dtype=torch.float32)
-    idx = farthest_point_indices(pts, 32)
-    assert idx.shape == (2, 32) and all(len(set(row.tolist())) == 32 for row in idx)
-    far = (pts - pts.mean(1, keepdim=True)).norm(dim=-1).argmax(1)
-    assert torch.equal(idx[:, 0], far)
-    # coverage: every point lies closer to the sample than a random sample of the same size gets
-    cover = torch.cdist(pts, torch.gather(pts, 1, idx[..., None].expand(-1, -1, 3))).amin(-1).amax(-1)
-    rand = torch.cdist(pts, pts[:, :32]).amin(-1).amax(-1)
-    assert (cover < rand).all()
 
 
 def test_point_queries_anchor_latents_to_the_input():

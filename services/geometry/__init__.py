@@ -1,0 +1,1 @@
+"""Geometry helpers shared by the stages: surface sampling and point-cloud subsampling."""
