@@ -127,7 +127,7 @@ def test_api_keys_and_tenant_isolation(harness):
 
 
 def test_rate_limit_429_with_retry_after(make_harness):
-    h = make_harness(request_rate_per_s=1.0, request_burst=3)
+    h = make_harness(request_rate_per_s=0.01, request_burst=3)  # no token refills within the test, however slow
     codes = [h.client.get("/v1/jobs").status_code for _ in range(5)]
     assert codes[:3] == [200, 200, 200] and codes[-1] == 429
     r = h.client.get("/v1/jobs")

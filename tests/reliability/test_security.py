@@ -263,7 +263,9 @@ def test_cors_off_by_default_and_on_when_configured(tmp_path, monkeypatch):
 
 
 def test_rate_and_concurrency_limits_per_tenant(tmp_path):
-    t = Tenants(tmp_path, request_rate_per_s=0.5, request_burst=8, active_jobs_per_tenant=2)
+    # one token per 100 s: at 0.5 / s the bucket could refill between the first 429 and the next request on a
+    # loaded machine (CI: the setup's rig job took 1.9 s and the 9th request got a 200)
+    t = Tenants(tmp_path, request_rate_per_s=0.01, request_burst=8, active_jobs_per_tenant=2)
     try:
         codes = [t.get("A", "/v1/jobs").status_code for _ in range(8)]
         assert 429 in codes, codes
