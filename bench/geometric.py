@@ -26,7 +26,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-DATA = Path("/work/shared/data")
+DATA = ROOT.parent / "shared" / "data"
 DEMO = ["fish", "crocodile", "deer", "spiderman"]
 SPEED_CASES = [(name, 0) for name in DEMO] + [("spiderman", 1), ("spiderman", 2)]
 QUATERNIUS = [

@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 CASES = [(8192, 70), (8192, 100)]
-XL = Path("/work/shared/data/demo/articulation_xl_sample")
+XL = ROOT.parent / "shared" / "data" / "demo" / "articulation_xl_sample"
 
 
 def _peak_mb() -> float:

@@ -27,10 +27,23 @@ def face_ids(uv: np.ndarray, depth: np.ndarray, faces: np.ndarray, width: int, h
 
 
 def silhouette(uv: np.ndarray, faces: np.ndarray, width: int, height: int) -> np.ndarray:
-    """uv (V, 2) pixels, faces (F, 3) -> (height, width) bool coverage (no depth order needed)."""
+    """uv (V, 2) pixels, faces (F, 3) -> (height, width) bool coverage (no depth order needed).
+
+    A face inside the image whose corners fall in one pixel or in two side by side is set as those pixels, all at
+    once: that is what ``cv2.fillConvexPoly`` draws for it (on 90k random such triangles not one pixel differed;
+    tests/unit/test_raster.py checks the whole image against OpenCV face by face), and on dense meshes most faces
+    are such (86 % of a 250k-face mesh at 256 px). The others are drawn one by one, at about 2 us a call.
+    """
     out = np.zeros((height, width), dtype=np.uint8)
-    tri = np.round(uv[faces] * (1 << _SHIFT)).astype(np.int32)
-    for t in tri:
+    fixed = np.round(uv * (1 << _SHIFT)).astype(np.int32)  # (V, 2) OpenCV's sub-pixel coordinates
+    pixel = (fixed + (1 << (_SHIFT - 1))) >> _SHIFT
+    inside = ((fixed >= 0) & (fixed <= (np.array([width, height]) - 1) << _SHIFT)).all(axis=1)  # OpenCV clips
+    a, b, c = (pixel[faces[:, i]] for i in range(3))
+    span = (np.maximum(np.maximum(a, b), c) - np.minimum(np.minimum(a, b), c)).sum(axis=1)
+    small = inside[faces[:, 0]] & inside[faces[:, 1]] & inside[faces[:, 2]] & (span <= 1)
+    px = np.concatenate([a[small], b[small], c[small]])
+    out[px[:, 1], px[:, 0]] = 1
+    for t in fixed[faces[~small]]:
         cv2.fillConvexPoly(out, t, 1, cv2.LINE_8, _SHIFT)
     return out.astype(bool)
 

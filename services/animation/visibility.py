@@ -28,35 +28,25 @@ class RayHits:
 
 
 def cast(camera: Camera, targets: np.ndarray, vertices: np.ndarray, faces: np.ndarray, *,
-         eps: float = 1e-4, grid: int = 64) -> RayHits:
-    """Rays from the camera centre to targets (N, 3) against the mesh vertices (V, 3), faces (F, 3)."""
+         eps: float = 1e-4, grid: int | None = None, chunk: int = 1 << 20) -> RayHits:
+    """Rays from the camera centre to targets (N, 3) against the mesh vertices (V, 3), faces (F, 3).
+
+    ``grid``: cells per side of the image grid the faces are binned on (default :func:`default_grid`); ``chunk``:
+    about how many ray/face pairs are tested at once, which bounds the memory. Neither changes the result: the grid
+    only prunes pairs that cannot hit.
+    """
     o = camera.centre.astype(np.float64)
     V = vertices.astype(np.float64)
     T = targets.astype(np.float64)
     tri = V[faces]  # (F, 3, 3)
 
-    def image(p):  # normalised image coordinates (..., 2) and depth (...)
-        pc = p @ camera.rotation.T + camera.translation
-        return pc[..., :2] / np.maximum(pc[..., 2:], 1e-9), pc[..., 2]
+    tri_uv, tri_z = _image(camera, tri)
+    tgt_uv, _ = _image(camera, T)
+    bins = _FaceBins(tgt_uv, tri_uv, (tri_z > 1e-9).all(axis=1), grid or default_grid(len(faces)))
 
-    tri_uv, tri_z = image(tri)
-    tgt_uv, _ = image(T)
-    r, f = _candidates(tgt_uv, tri_uv, (tri_z > 1e-9).all(axis=1), grid)
-
-    e1, e2 = tri[f, 1] - tri[f, 0], tri[f, 2] - tri[f, 0]
-    d = T[r] - o
-    p = np.cross(d, e2)
-    det = np.einsum("ij,ij->i", e1, p)
-    ok = np.abs(det) > 1e-14
-    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
-    tv = o - tri[f, 0]
-    u = np.einsum("ij,ij->i", tv, p) * inv
-    q = np.cross(tv, e1)
-    v = np.einsum("ij,ij->i", d, q) * inv
-    s = np.einsum("ij,ij->i", e2, q) * inv
-    e = 1e-9  # rays through a shared edge must not slip between its two faces
-    hit = ok & (u >= -e) & (v >= -e) & (u + v <= 1 + e) & (s > eps) & (s < 1 - eps)
-    r, f, u, v, s = r[hit], f[hit], u[hit], v[hit], s[hit]
+    empty = np.zeros(0, dtype=np.int64)
+    found = [_hits(o, T, tri, empty, empty, eps)] + [_hits(o, T, tri, r, f, eps) for r, f in bins.pairs(chunk)]
+    r, f, u, v, s = (np.concatenate(c) for c in zip(*found))
 
     N = len(T)
     # a ray through a shared edge or vertex hits several faces at one point: count each point once
@@ -72,35 +62,80 @@ def cast(camera: Camera, targets: np.ndarray, vertices: np.ndarray, faces: np.nd
     return RayHits(count, face, bary, s_best)
 
 
-def _candidates(pts: np.ndarray, tri_uv: np.ndarray, in_front: np.ndarray, grid: int) -> tuple[np.ndarray, np.ndarray]:
-    """(ray, face) pairs whose image point pts (N, 2) lies in the cells of a face's bounding box tri_uv (F, 3, 2).
+def _image(camera: Camera, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points p (..., 3) -> normalised image coordinates (..., 2) and depth (...)."""
+    pc = p @ camera.rotation.T + camera.translation
+    return pc[..., :2] / np.maximum(pc[..., 2:], 1e-9), pc[..., 2]
 
-    The image is cut into grid x grid cells; faces not fully in front of the camera pair with every ray.
-    """
-    front = np.nonzero(in_front)[0]
-    lo, hi = tri_uv[front].min(axis=1), tri_uv[front].max(axis=1)
-    origin = np.minimum(pts.min(axis=0), lo.min(axis=0, initial=np.inf))
-    size = np.maximum(np.maximum(pts.max(axis=0), hi.max(axis=0, initial=-np.inf)) - origin, 1e-12) / grid
-    c0 = np.clip(np.floor((lo - origin) / size), 0, grid - 1).astype(np.int64)
-    c1 = np.clip(np.floor((hi - origin) / size), 0, grid - 1).astype(np.int64)
-    nx, ny = c1[:, 0] - c0[:, 0] + 1, c1[:, 1] - c0[:, 1] + 1
-    per = nx * ny
-    fi = np.repeat(np.arange(len(front)), per)
-    k = np.arange(len(fi)) - np.repeat(np.cumsum(per) - per, per)  # index inside each face's cell block
-    cell = (c0[fi, 1] + k // nx[fi]) * grid + c0[fi, 0] + k % nx[fi]
-    order = np.argsort(cell, kind="stable")
-    cell, fi = cell[order], front[fi[order]]
-    pc = np.clip(np.floor((pts - origin) / size), 0, grid - 1).astype(np.int64)
-    pcell = pc[:, 1] * grid + pc[:, 0]
-    a, b = np.searchsorted(cell, pcell, "left"), np.searchsorted(cell, pcell, "right")
-    n = b - a
-    r = np.repeat(np.arange(len(pts)), n)
-    f = fi[np.repeat(a, n) + np.arange(len(r)) - np.repeat(np.cumsum(n) - n, n)]
-    back = np.nonzero(~in_front)[0]
-    if len(back):
-        r = np.concatenate([r, np.repeat(np.arange(len(pts)), len(back))])
-        f = np.concatenate([f, np.tile(back, len(pts))])
-    return r, f
+
+def default_grid(faces: int) -> int:
+    """Cells per side of :func:`cast`'s image grid for a mesh of ``faces`` faces: sqrt(F) / 2, in [64, 2048], so
+    that a cell holds a few faces however dense the mesh (a fixed 64 x 64 grid paired each ray of a 250k-face mesh
+    with hundreds of faces: 9 GB and 56 s for its vertices' visibility; ``bench/visibility.py``)."""
+    return int(min(max(64, round(np.sqrt(faces) / 2)), 2048))
+
+
+def _hits(o: np.ndarray, T: np.ndarray, tri: np.ndarray, r: np.ndarray, f: np.ndarray, eps: float):
+    """Moller-Trumbore on the pairs (ray r (P,), face f (P,)): origin o (3,), targets T (N, 3), tri (F, 3, 3).
+    Returns (ray, face, u, v, s) of the pairs that hit strictly between the camera and the target (s in
+    (eps, 1 - eps), the fraction of the way)."""
+    e1, e2 = tri[f, 1] - tri[f, 0], tri[f, 2] - tri[f, 0]
+    d = T[r] - o
+    p = np.cross(d, e2)
+    det = np.einsum("ij,ij->i", e1, p)
+    ok = np.abs(det) > 1e-14
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    tv = o - tri[f, 0]
+    u = np.einsum("ij,ij->i", tv, p) * inv
+    q = np.cross(tv, e1)
+    v = np.einsum("ij,ij->i", d, q) * inv
+    s = np.einsum("ij,ij->i", e2, q) * inv
+    e = 1e-9  # rays through a shared edge must not slip between its two faces
+    hit = ok & (u >= -e) & (v >= -e) & (u + v <= 1 + e) & (s > eps) & (s < 1 - eps)
+    return r[hit], f[hit], u[hit], v[hit], s[hit]
+
+
+class _FaceBins:
+    """Faces binned by the image cells their projected bounding box covers, to pair rays with the faces they may
+    hit. pts (N, 2) the rays' image points, tri_uv (F, 3, 2) the faces', in_front (F,) bool: faces not fully in
+    front of the camera pair with every ray; the image is cut into grid x grid cells."""
+
+    def __init__(self, pts: np.ndarray, tri_uv: np.ndarray, in_front: np.ndarray, grid: int):
+        front = np.nonzero(in_front)[0]
+        lo, hi = tri_uv[front].min(axis=1), tri_uv[front].max(axis=1)
+        origin = np.minimum(pts.min(axis=0), lo.min(axis=0, initial=np.inf))
+        size = np.maximum(np.maximum(pts.max(axis=0), hi.max(axis=0, initial=-np.inf)) - origin, 1e-12) / grid
+        c0 = np.clip(np.floor((lo - origin) / size), 0, grid - 1).astype(np.int64)
+        c1 = np.clip(np.floor((hi - origin) / size), 0, grid - 1).astype(np.int64)
+        nx, ny = c1[:, 0] - c0[:, 0] + 1, c1[:, 1] - c0[:, 1] + 1
+        per = nx * ny
+        fi = np.repeat(np.arange(len(front)), per)
+        k = np.arange(len(fi)) - np.repeat(np.cumsum(per) - per, per)  # index inside each face's cell block
+        cell = (c0[fi, 1] + k // nx[fi]) * grid + c0[fi, 0] + k % nx[fi]
+        order = np.argsort(cell, kind="stable")
+        self.cell_face = front[fi[order]]  # face ids sorted by cell
+        cell = cell[order]
+        pc = np.clip(np.floor((pts - origin) / size), 0, grid - 1).astype(np.int64)
+        pcell = pc[:, 1] * grid + pc[:, 0]
+        self.first = np.searchsorted(cell, pcell, "left")  # (N,) each ray's run in cell_face
+        self.count = np.searchsorted(cell, pcell, "right") - self.first
+        self.back = np.nonzero(~in_front)[0]
+
+    def pairs(self, chunk: int):
+        """Yields (ray (P,), face (P,)) int64 arrays, about ``chunk`` pairs at a time, covering every candidate pair."""
+        per_ray = self.count + len(self.back)
+        bounds = np.searchsorted(np.cumsum(per_ray), np.arange(chunk, per_ray.sum() + chunk, chunk), "right")
+        lo = 0
+        for hi in np.unique(np.minimum(np.maximum(bounds, 1), len(per_ray))):
+            rays = np.arange(lo, hi)
+            n = self.count[rays]
+            r = np.repeat(rays, n)
+            f = self.cell_face[np.repeat(self.first[rays], n) + np.arange(len(r)) - np.repeat(np.cumsum(n) - n, n)]
+            if len(self.back):
+                r = np.concatenate([r, np.repeat(rays, len(self.back))])
+                f = np.concatenate([f, np.tile(self.back, len(rays))])
+            yield r, f
+            lo = hi
 
 
 def visible_vertices(camera: Camera, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

@@ -12,7 +12,7 @@ from services.animation.camera import from_preset, look_at
 from services.animation.deform import SurfacePoints, joint_transforms, max_influences, pose_mesh, skin
 from services.animation.metrics import depth_error_pct, joint_error_pct
 from services.animation.render import preset_of
-from services.animation.visibility import joint_anchors, point_visible, visible_vertices
+from services.animation.visibility import cast, joint_anchors, point_visible, visible_vertices
 from services.assets.cameras import PRESETS
 from services.geometry.surface_samples import sample_faces
 from services.rig.kinematics import pose_vertices
@@ -76,6 +76,25 @@ def test_ray_casting_finds_the_visible_cap_of_a_sphere():
     hits = joint_anchors(cam, np.array([[0.0, 0.0, 0.0], [0.02, 0.01, 0.0], [0.0, 0.0, 2.5]]), V, F)
     assert hits.count.tolist() == [1, 1, 0]  # inside: behind one surface (the first ray meets a vertex), outside: none
     assert hits.s[0] == pytest.approx(2 / 3, abs=2e-3)  # first hit near (0, 0, 1)
+
+
+def test_ray_casting_is_the_same_for_any_grid_and_chunk():
+    # two spheres, the near one hiding part of the far one, and a sheet that reaches behind the camera (its faces
+    # pair with every ray); grid 1 pairs every ray with every face, which is brute force
+    near, far = trimesh.creation.icosphere(2, radius=0.4), trimesh.creation.icosphere(2)
+    sheet = trimesh.Trimesh([[1.2, -2, -1], [1.2, 2, -1], [1.2, 0, 5]], [[0, 1, 2]])
+    m = trimesh.util.concatenate([near.apply_translation((0.3, 0.2, 1.2)), far, sheet])
+    V, F = np.asarray(m.vertices), np.asarray(m.faces)
+    cam = look_at((0, 0, 3), fov=0.69, width=256, height=256)
+    targets = np.vstack([V, np.random.default_rng(0).uniform(-1.5, 1.5, (200, 3))])
+    ref = cast(cam, targets, V, F, grid=1)
+    assert (ref.count > 0).mean() > 0.3 and (ref.count == 0).mean() > 0.1
+    for grid, chunk in ((None, 1 << 20), (7, 50), (300, 1), (64, 10_000)):
+        hits = cast(cam, targets, V, F, grid=grid, chunk=chunk)
+        np.testing.assert_array_equal(hits.count, ref.count)
+        np.testing.assert_array_equal(hits.face, ref.face)
+        np.testing.assert_allclose(hits.bary, ref.bary, atol=1e-12)
+        np.testing.assert_allclose(hits.s, ref.s, atol=1e-12)
 
 
 def test_splatted_zbuffer_hides_the_far_side():
