@@ -103,8 +103,9 @@ class _FaceBins:
     def __init__(self, pts: np.ndarray, tri_uv: np.ndarray, in_front: np.ndarray, grid: int):
         front = np.nonzero(in_front)[0]
         lo, hi = tri_uv[front].min(axis=1), tri_uv[front].max(axis=1)
-        origin = np.minimum(pts.min(axis=0), lo.min(axis=0, initial=np.inf))
-        size = np.maximum(np.maximum(pts.max(axis=0), hi.max(axis=0, initial=-np.inf)) - origin, 1e-12) / grid
+        origin = np.minimum(pts.min(axis=0, initial=np.inf), lo.min(axis=0, initial=np.inf))
+        size = np.maximum(np.maximum(pts.max(axis=0, initial=-np.inf), hi.max(axis=0, initial=-np.inf)) - origin,
+                          1e-12) / grid
         c0 = np.clip(np.floor((lo - origin) / size), 0, grid - 1).astype(np.int64)
         c1 = np.clip(np.floor((hi - origin) / size), 0, grid - 1).astype(np.int64)
         nx, ny = c1[:, 0] - c0[:, 0] + 1, c1[:, 1] - c0[:, 1] + 1

@@ -95,6 +95,7 @@ def test_ray_casting_is_the_same_for_any_grid_and_chunk():
         np.testing.assert_array_equal(hits.face, ref.face)
         np.testing.assert_allclose(hits.bary, ref.bary, atol=1e-12)
         np.testing.assert_allclose(hits.s, ref.s, atol=1e-12)
+    assert cast(cam, np.zeros((0, 3)), V, F).face.shape == (0,)  # no ray: nothing to test, no error
 
 
 def test_splatted_zbuffer_hides_the_far_side():
