@@ -13,6 +13,7 @@ the candidate ray/face pairs and the peak RSS.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import resource
 import statistics
@@ -51,13 +52,11 @@ def _measure(level: int, setting: str, repeats: int) -> dict:
         hits = visibility.cast(cam, V, V, F, **kwargs)
         times.append(time.perf_counter() - t0)
         vis = hits.count == 0
-    uv, _ = visibility._image(cam, V)
-    tri_uv, tri_z = visibility._image(cam, V[F])
-    bins = visibility._FaceBins(uv, tri_uv, (tri_z > 1e-9).all(axis=1), kwargs.get("grid") or visibility.default_grid(len(F)))
+    pairs = visibility._FaceBins(cam, V, V[F], kwargs.get("grid")).per_ray.sum()  # what cast pairs
     return {"level": level, "setting": setting, "vertices": len(V), "faces": len(F),
-            "median_s": statistics.median(times), "pairs": int((bins.count + len(bins.back)).sum()),
+            "median_s": statistics.median(times), "pairs": int(pairs),
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-            "visible": int(vis.sum()), "visible_hash": int(np.packbits(vis).astype(np.uint64).sum())}
+            "visible": int(vis.sum()), "visible_sha256": hashlib.sha256(np.packbits(vis).tobytes()).hexdigest()}
 
 
 def main() -> None:
@@ -81,7 +80,7 @@ def main() -> None:
                   f"pairs {r['pairs'] / 1e6:8.2f} M  peak RSS {r['peak_rss_mb']:7.0f} MB  visible {r['visible']}",
                   flush=True)
         a, b = rows[-2], rows[-1]
-        same = a["visible"] == b["visible"] and a["visible_hash"] == b["visible_hash"]
+        same = a["visible_sha256"] == b["visible_sha256"]
         print(f"level {level} grid64 / default: time {b['median_s'] / a['median_s']:.1f}x, peak RSS "
               f"{b['peak_rss_mb'] / a['peak_rss_mb']:.1f}x, same visibility: {same}", flush=True)
     if args.json:

@@ -39,10 +39,7 @@ def cast(camera: Camera, targets: np.ndarray, vertices: np.ndarray, faces: np.nd
     V = vertices.astype(np.float64)
     T = targets.astype(np.float64)
     tri = V[faces]  # (F, 3, 3)
-
-    tri_uv, tri_z = _image(camera, tri)
-    tgt_uv, _ = _image(camera, T)
-    bins = _FaceBins(tgt_uv, tri_uv, (tri_z > 1e-9).all(axis=1), grid or default_grid(len(faces)))
+    bins = _FaceBins(camera, T, tri, grid)
 
     empty = np.zeros(0, dtype=np.int64)
     found = [_hits(o, T, tri, empty, empty, eps)] + [_hits(o, T, tri, r, f, eps) for r, f in bins.pairs(chunk)]
@@ -96,11 +93,16 @@ def _hits(o: np.ndarray, T: np.ndarray, tri: np.ndarray, r: np.ndarray, f: np.nd
 
 
 class _FaceBins:
-    """Faces binned by the image cells their projected bounding box covers, to pair rays with the faces they may
-    hit. pts (N, 2) the rays' image points, tri_uv (F, 3, 2) the faces', in_front (F,) bool: faces not fully in
-    front of the camera pair with every ray; the image is cut into grid x grid cells."""
+    """Faces binned by the image cells their projected bounding box covers, to pair the rays from the camera to
+    targets (N, 3) with the faces tri (F, 3, 3) they may hit. The image is cut into grid x grid cells (default
+    :func:`default_grid`); faces not fully in front of the camera pair with every ray. ``per_ray`` (N,) counts each
+    ray's pairs."""
 
-    def __init__(self, pts: np.ndarray, tri_uv: np.ndarray, in_front: np.ndarray, grid: int):
+    def __init__(self, camera: Camera, targets: np.ndarray, tri: np.ndarray, grid: int | None = None):
+        grid = grid or default_grid(len(tri))
+        pts, _ = _image(camera, targets)
+        tri_uv, tri_z = _image(camera, tri)
+        in_front = (tri_z > 1e-9).all(axis=1)
         front = np.nonzero(in_front)[0]
         lo, hi = tri_uv[front].min(axis=1), tri_uv[front].max(axis=1)
         origin = np.minimum(pts.min(axis=0, initial=np.inf), lo.min(axis=0, initial=np.inf))
@@ -121,10 +123,11 @@ class _FaceBins:
         self.first = np.searchsorted(cell, pcell, "left")  # (N,) each ray's run in cell_face
         self.count = np.searchsorted(cell, pcell, "right") - self.first
         self.back = np.nonzero(~in_front)[0]
+        self.per_ray = self.count + len(self.back)
 
     def pairs(self, chunk: int):
         """Yields (ray (P,), face (P,)) int64 arrays, about ``chunk`` pairs at a time, covering every candidate pair."""
-        per_ray = self.count + len(self.back)
+        per_ray = self.per_ray
         bounds = np.searchsorted(np.cumsum(per_ray), np.arange(chunk, per_ray.sum() + chunk, chunk), "right")
         lo = 0
         for hi in np.unique(np.minimum(np.maximum(bounds, 1), len(per_ray))):
