@@ -9,12 +9,15 @@ weights (services.skinning.geometric) transferred from the vertices to the point
 (the prior-expected bone coordinates) and a learned logit bias (see services.skinning.model).
 
 Back to vertices (services.skinning.vertex_weights): k nearest points blended by inverse distance, optional
-symmetric 1-ring smoothing, a threshold relative to the row max, renormalised; the values used are stored in the
-checkpoint (``post``) and were picked on the validation split by ``puppeteer3d eval skin``.
+symmetric 1-ring smoothing, an optional blend with the heat prior at the vertices (``prior_blend``: the network
+alone ties its prior on held-out packs, the even blend beats both; models/skin-v1/MODEL_CARD.md), a threshold
+relative to the row max, renormalised; the values used are stored in the checkpoint (``post``) and were picked with
+``puppeteer3d eval skin``.
 """
 from __future__ import annotations
 
 import functools
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +30,7 @@ from services.skinning.vertex_weights import points_to_vertices, vertex_weights
 
 NUM_POINTS = 8192
 PRIOR_TOP_K = 8
-DEFAULT_POST = {"k": 3, "smooth": False, "relative": 0.15}
+DEFAULT_POST = {"k": 3, "smooth": False, "relative": 0.15, "prior_blend": 0.0}
 
 
 def bone_coordinates(joints: np.ndarray, parents: np.ndarray) -> np.ndarray:
@@ -86,14 +89,20 @@ def dense_from_sparse(idx: np.ndarray, val: np.ndarray, J: int) -> np.ndarray:
     return out
 
 
-def point_prior(vertices: np.ndarray, faces: np.ndarray, rig: Rig, points: np.ndarray) -> np.ndarray:
-    """Heat-diffusion weights of the geometric fallback at the (N, 3) points: (N, J) float32, rows sum to 1.
-
-    vertices (V, 3), faces (F, 3) and the rig in one frame; weights are transferred by 3 nearest vertices."""
+def vertex_prior(vertices: np.ndarray, faces: np.ndarray, rig: Rig) -> np.ndarray:
+    """The geometric fallback's heat-diffusion weights (services.skinning.geometric) at the (V, 3) vertices of the
+    (F, 3) faces: (V, J) float64, rows sum to 1; mesh and rig in one frame."""
     from services.skinning.geometric import geometric_weights
 
     mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64), process=False)
-    Wv = geometric_weights(mesh, Rig(rig.joints, rig.parents, rig.names))
+    return geometric_weights(mesh, Rig(rig.joints, rig.parents, rig.names))
+
+
+def point_prior(vertices: np.ndarray, faces: np.ndarray, rig: Rig, points: np.ndarray,
+                weights: np.ndarray | None = None) -> np.ndarray:
+    """:func:`vertex_prior` (or the given (V, J) ``weights``) at the (N, 3) points by 3 nearest vertices: (N, J)
+    float32, rows sum to 1."""
+    Wv = vertex_prior(vertices, faces, rig) if weights is None else weights
     return points_to_vertices(np.asarray(vertices), Wv, points, k=3).astype(np.float32)
 
 
@@ -135,30 +144,52 @@ def predict_point_weights(model, points: np.ndarray, rig: Rig, prior: np.ndarray
     return model(pts, bones, dist, prior=pri)[0].numpy()
 
 
+@dataclass
+class NetworkInputs:
+    """One mesh and skeleton prepared for the network, in the evaluation frame: ``points`` (N, 6) points + normals,
+    ``vertices`` (V, 3), ``rig`` the framed skeleton, ``vertex_prior`` (V, J) and ``prior`` (N, J) the heat weights
+    at the vertices and points (None when the network takes no prior)."""
+
+    points: np.ndarray
+    vertices: np.ndarray
+    rig: Rig
+    vertex_prior: np.ndarray | None
+    prior: np.ndarray | None
+
+
+def network_inputs(mesh: trimesh.Trimesh, rig: Rig, use_prior: bool, seed: int = 0) -> NetworkInputs:
+    """mesh (V vertices) and a Rig in the mesh's frame -> :class:`NetworkInputs` (NUM_POINTS seeded samples)."""
+    frame, pts, normals = eval_frame(mesh, seed, NUM_POINTS)
+    verts = frame.apply(mesh.vertices).astype(np.float32)
+    framed = frame.apply_rig(Rig(rig.joints, rig.parents, rig.names))
+    points = np.concatenate([frame.apply(pts), normals], axis=1).astype(np.float32)
+    if not use_prior:
+        return NetworkInputs(points, verts, framed, None, None)
+    Wv = vertex_prior(verts, mesh.faces, framed)
+    return NetworkInputs(points, verts, framed, Wv, point_prior(verts, mesh.faces, framed, points[:, :3], Wv))
+
+
 def predict_weights(mesh: trimesh.Trimesh, rig: Rig, model_path: str | Path | None = None, *, seed: int = 0,
                     post: dict | None = None) -> np.ndarray:
     """mesh (V vertices) and a Rig (J joints, the mesh's frame; weights ignored) -> (V, J) float32, rows sum to 1.
 
     ``model_path`` defaults to the shipped checkpoint; ``post`` overrides the checkpoint's vertex post-processing
-    (keys k, smooth, relative). Any J works; see :class:`services.skinning.model.SkinningNet` for the memory
-    limit. A one-joint rig gives every vertex weight 1.
+    (keys k, smooth, relative, prior_blend: see :func:`services.skinning.vertex_weights.vertex_weights`). Any J
+    works; see :class:`services.skinning.model.SkinningNet` for the memory limit. A one-joint rig gives every vertex
+    weight 1.
     """
     path = model_path or default_checkpoint()
     if path is None:
         raise FileNotFoundError("no skinning checkpoint is installed (models/skin-*/model.pt)")
     model, ckpt_post = load_model(path)
     post = dict(ckpt_post, **(post or {}))
-    V = len(mesh.vertices)
     if rig.num_joints == 1:
-        return np.ones((V, 1), np.float32)
-    frame, pts, normals = eval_frame(mesh, seed, NUM_POINTS)
-    verts = frame.apply(mesh.vertices).astype(np.float32)
-    framed = frame.apply_rig(Rig(rig.joints, rig.parents, rig.names))
-    points = np.concatenate([frame.apply(pts), normals], axis=1).astype(np.float32)
-    prior = point_prior(verts, mesh.faces, framed, points[:, :3]) if model.cfg.use_prior else None
-    W = predict_point_weights(model, points, framed, prior)
-    return vertex_weights(points[:, :3], W, verts, np.asarray(mesh.faces), k=int(post["k"]),
-                          smooth=bool(post["smooth"]), relative=float(post["relative"]))
+        return np.ones((len(mesh.vertices), 1), np.float32)
+    x = network_inputs(mesh, rig, model.cfg.use_prior, seed)
+    W = predict_point_weights(model, x.points, x.rig, x.prior)
+    return vertex_weights(x.points[:, :3], W, x.vertices, np.asarray(mesh.faces), k=int(post["k"]),
+                          smooth=bool(post["smooth"]), relative=float(post["relative"]), prior=x.vertex_prior,
+                          prior_blend=float(post["prior_blend"]))
 
 
 def shipped_predictor(mesh: trimesh.Trimesh, rig: Rig) -> np.ndarray:

@@ -415,10 +415,9 @@ def tune_post(model_path: Path, data: str | Path, split: str = "validation", gri
     per setting, best (lowest mean L1) first."""
     from services.data.split import split_of
     from services.eval.evaluate import find_sources, load_source
-    from services.eval.frame import eval_frame
     from services.eval.skin_metrics import deformation_error, skin_scores
     from services.rig.rig import Rig
-    from services.skinning.predict import NUM_POINTS, load_model, predict_point_weights
+    from services.skinning.predict import load_model, network_inputs, predict_point_weights
     from services.skinning.vertex_weights import vertex_weights
 
     grid = grid or POST_GRID
@@ -429,15 +428,13 @@ def tune_post(model_path: Path, data: str | Path, split: str = "validation", gri
             continue
         asset = load_source(src)
         rig = asset.rig
-        frame, pts, normals = eval_frame(asset.mesh, 0, NUM_POINTS)
-        verts = frame.apply(asset.mesh.vertices).astype(np.float32)
-        framed = frame.apply_rig(Rig(rig.joints, rig.parents, rig.names))
-        points = np.concatenate([frame.apply(pts), normals], axis=1).astype(np.float32)
-        prior = point_prior(verts, asset.mesh.faces, framed, points[:, :3]) if model.cfg.use_prior else None
-        Wp = predict_point_weights(model, points, framed, prior)
+        x = network_inputs(asset.mesh, rig, model.cfg.use_prior)
+        Wp = predict_point_weights(model, x.points, x.rig, x.prior)
+        verts, framed = x.vertices, x.rig
         gt_framed = Rig(framed.joints, rig.parents, rig.names, rig.weights)
         for i, post in enumerate(grid):
-            W = vertex_weights(points[:, :3], Wp, verts, np.asarray(asset.mesh.faces), **post)
+            W = vertex_weights(x.points[:, :3], Wp, verts, np.asarray(asset.mesh.faces), prior=x.vertex_prior,
+                               **post)
             sc = skin_scores(W, rig.weights)
             sc["deform_error"] = deformation_error(verts, W, gt_framed)
             per[i].append(sc)

@@ -115,12 +115,20 @@ def vertex_weights(
     relative: float = 0.35,
     absolute: float = 0.0,
     top_k: int | None = None,
+    prior: np.ndarray | None = None,
+    prior_blend: float = 0.0,
 ) -> np.ndarray:
-    """The whole chain: transfer (k nearest), optional symmetric 1-ring smoothing over ``faces`` (F, 3), threshold,
-    optional top-k. points (N, 3), point_weights (N, J), vertices (V, 3) -> (V, J) float32, rows summing to 1."""
+    """The whole chain: transfer (k nearest), optional symmetric 1-ring smoothing over ``faces`` (F, 3), optional
+    blend ``(1 - prior_blend) W + prior_blend prior`` with (V, J) rows summing to 1 (the skinning network's heat
+    prior at the vertices), threshold, optional top-k. points (N, 3), point_weights (N, J), vertices (V, 3) ->
+    (V, J) float32, rows summing to 1."""
     W = points_to_vertices(points, point_weights, vertices, k=k)
     if smooth and faces is not None and len(faces):
         W = smooth_one_ring(W, mesh_edges(faces))
+    if prior_blend > 0:
+        if prior is None or np.shape(prior) != W.shape:
+            raise ValueError(f"prior_blend {prior_blend} needs a prior of shape {W.shape}")
+        W = (1.0 - prior_blend) * W + prior_blend * np.asarray(prior, dtype=np.float64)
     W = threshold_weights(W, relative=relative, absolute=absolute)
     if top_k is not None:
         W = limit_influences(W, top_k)

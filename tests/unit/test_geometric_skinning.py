@@ -205,3 +205,18 @@ def test_full_chain_gives_float32_partition_of_unity():
     W = vertex_weights(pts, pw, mesh.vertices, mesh.faces, k=3, smooth=True, relative=0.35, top_k=4)
     assert W.dtype == np.float32 and W.shape == (len(mesh.vertices), 5)
     assert np.allclose(W.sum(axis=1), 1, atol=1e-5) and ((W > 0).sum(axis=1) <= 4).all()
+
+
+def test_prior_blend_mixes_the_network_and_the_prior_before_the_threshold():
+    mesh = trimesh.creation.icosphere(1)
+    pts = mesh.vertices.copy()
+    net = np.tile([1.0, 0.0, 0.0], (len(pts), 1))  # the network says joint 0
+    prior = np.tile([0.0, 1.0, 0.0], (len(pts), 1))  # the prior says joint 1
+    for blend, relative, row in ((0.5, 0.15, [0.5, 0.5, 0]), (0.25, 0.3, [0.75, 0.25, 0]), (0.25, 0.35, [1, 0, 0]),
+                                 (0.2, 0.35, [1, 0, 0]), (0.0, 0.15, [1, 0, 0]), (1.0, 0.15, [0, 1, 0])):
+        W = vertex_weights(pts, net, mesh.vertices, relative=relative, prior=prior, prior_blend=blend)
+        np.testing.assert_allclose(W, np.tile(row, (len(pts), 1)), atol=1e-6, err_msg=f"blend {blend}")
+    with pytest.raises(ValueError, match="prior"):
+        vertex_weights(pts, net, mesh.vertices, prior_blend=0.5)
+    with pytest.raises(ValueError, match="prior"):
+        vertex_weights(pts, net, mesh.vertices, prior=prior[:, :2], prior_blend=0.5)

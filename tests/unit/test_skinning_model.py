@@ -8,7 +8,7 @@ import trimesh
 
 from services.rig.rig import Rig
 from services.skinning.model import SkinConfig, SkinningNet
-from services.skinning.predict import bone_coordinates, hop_distances, predict_weights, sparse_top_k
+from services.skinning.predict import bone_coordinates, hop_distances, network_inputs, predict_weights, sparse_top_k
 
 torch.set_num_threads(1)
 
@@ -188,3 +188,13 @@ def test_predict_weights_end_to_end(tmp_path):
     assert W.shape == (len(mesh.vertices), 3)
     np.testing.assert_allclose(W.sum(1), 1, atol=1e-5)
     assert W.dtype == np.float32 and np.all(W >= 0)
+
+    # prior_blend: the network's vertex weights blended with the heat prior the network reads, before the threshold
+    # (a network blind to its prior, so that the two differ)
+    m.prior_gain.data.zero_()
+    path = tmp_path / "blind.pt"
+    torch.save({"config": m.cfg.to_dict(), "model": m.state_dict(), "post": {"k": 3}}, path)
+    net, heat, half = (predict_weights(mesh, rig, path, post={"relative": 0.0, "prior_blend": b}) for b in (0, 1, 0.5))
+    np.testing.assert_allclose(heat, network_inputs(mesh, rig, True).vertex_prior, atol=1e-5)
+    np.testing.assert_allclose(half, (net + heat) / 2, atol=1e-5)
+    assert np.abs(net - heat).max() > 0.1  # the blend is not a no-op on this untrained network
