@@ -405,7 +405,9 @@ if __name__ == "__main__":
 
 
 # ------------------------------------------------------------------------------------ vertex post-processing
-POST_GRID = [{"k": k, "smooth": sm, "relative": r} for k in (1, 3, 8) for sm in (False, True) for r in (0.0, 0.15, 0.35)]
+# prior_blend 0.5 is skin-v1's (models/skin-v1/MODEL_CARD.md); a network without a prior gets the 0 entries only
+POST_GRID = [{"k": k, "smooth": sm, "relative": r, "prior_blend": b} for k in (1, 3, 8) for sm in (False, True)
+             for r in (0.0, 0.15, 0.35) for b in (0.0, 0.5)]
 
 
 def tune_post(model_path: Path, data: str | Path, split: str = "validation", grid: list[dict] | None = None,
@@ -420,8 +422,8 @@ def tune_post(model_path: Path, data: str | Path, split: str = "validation", gri
     from services.skinning.predict import load_model, network_inputs, predict_point_weights
     from services.skinning.vertex_weights import vertex_weights
 
-    grid = grid or POST_GRID
     model, _ = load_model(model_path)
+    grid = grid or [p for p in POST_GRID if model.cfg.use_prior or not p["prior_blend"]]
     per = [[] for _ in grid]
     for src in find_sources(data):
         if split and split_of(src.mesh) != split:

@@ -198,3 +198,22 @@ def test_predict_weights_end_to_end(tmp_path):
     np.testing.assert_allclose(heat, network_inputs(mesh, rig, True).vertex_prior, atol=1e-5)
     np.testing.assert_allclose(half, (net + heat) / 2, atol=1e-5)
     assert np.abs(net - heat).max() > 0.1  # the blend is not a no-op on this untrained network
+
+
+def test_tune_post_scores_the_blend_with_the_prior(tmp_path):
+    from pathlib import Path
+
+    from services.skinning.train import tune_post
+
+    fixture = Path(__file__).resolve().parents[1] / "fixtures" / "quaternius" / "Lever.glb"
+    grid = [{"k": 3, "smooth": False, "relative": 0.15, "prior_blend": b} for b in (0.0, 1.0)]
+    scores = []
+    for gain, name in ((0.0, "blind.pt"), (1.0, "prior.pt")):  # two networks that differ, one prior
+        m = tiny()
+        m.prior_gain.data.fill_(gain)
+        torch.save({"config": m.cfg.to_dict(), "model": m.state_dict()}, tmp_path / name)
+        out = tune_post(tmp_path / name, fixture, split=None, grid=grid, log=lambda *_: None)
+        assert sorted(r["l1"] for r in out) == [r["l1"] for r in out]  # best first
+        scores.append({r["post"]["prior_blend"]: r for r in out})
+    assert scores[0][1.0]["l1"] == pytest.approx(scores[1][1.0]["l1"], abs=1e-9)  # blend 1: the prior alone
+    assert abs(scores[0][0.0]["l1"] - scores[1][0.0]["l1"]) > 1e-3  # blend 0: each network's own weights
