@@ -98,12 +98,15 @@ def vertex_prior(vertices: np.ndarray, faces: np.ndarray, rig: Rig) -> np.ndarra
     return geometric_weights(mesh, Rig(rig.joints, rig.parents, rig.names))
 
 
-def point_prior(vertices: np.ndarray, faces: np.ndarray, rig: Rig, points: np.ndarray,
-                weights: np.ndarray | None = None) -> np.ndarray:
-    """:func:`vertex_prior` (or the given (V, J) ``weights``) at the (N, 3) points by 3 nearest vertices: (N, J)
-    float32, rows sum to 1."""
-    Wv = vertex_prior(vertices, faces, rig) if weights is None else weights
-    return points_to_vertices(np.asarray(vertices), Wv, points, k=3).astype(np.float32)
+def prior_at_points(vertices: np.ndarray, weights: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(V, J) prior weights at the (V, 3) vertices -> (N, J) float32 at the (N, 3) points by 3 nearest vertices,
+    rows sum to 1."""
+    return points_to_vertices(np.asarray(vertices), weights, points, k=3).astype(np.float32)
+
+
+def point_prior(vertices: np.ndarray, faces: np.ndarray, rig: Rig, points: np.ndarray) -> np.ndarray:
+    """:func:`vertex_prior` at the (N, 3) points (:func:`prior_at_points`): (N, J) float32, rows sum to 1."""
+    return prior_at_points(vertices, vertex_prior(vertices, faces, rig), points)
 
 
 @functools.lru_cache(maxsize=4)
@@ -166,7 +169,7 @@ def network_inputs(mesh: trimesh.Trimesh, rig: Rig, use_prior: bool, seed: int =
     if not use_prior:
         return NetworkInputs(points, verts, framed, None, None)
     Wv = vertex_prior(verts, mesh.faces, framed)
-    return NetworkInputs(points, verts, framed, Wv, point_prior(verts, mesh.faces, framed, points[:, :3], Wv))
+    return NetworkInputs(points, verts, framed, Wv, prior_at_points(verts, Wv, points[:, :3]))
 
 
 def predict_weights(mesh: trimesh.Trimesh, rig: Rig, model_path: str | Path | None = None, *, seed: int = 0,

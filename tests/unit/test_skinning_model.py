@@ -1,6 +1,8 @@
 """Skinning network (services.skinning.model), its data prep (predict) and training helpers (train): fast, tiny."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -201,8 +203,6 @@ def test_predict_weights_end_to_end(tmp_path):
 
 
 def test_tune_post_scores_the_blend_with_the_prior(tmp_path):
-    from pathlib import Path
-
     from services.skinning.train import tune_post
 
     fixture = Path(__file__).resolve().parents[1] / "fixtures" / "quaternius" / "Lever.glb"
