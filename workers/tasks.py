@@ -5,7 +5,7 @@ import logging
 import os
 import random
 
-from celery.signals import worker_process_init
+from celery.signals import worker_init, worker_process_init
 
 from services.pipeline.flow import QUEUE_OF_STAGE, WEBHOOK_QUEUE
 from services.pipeline.runner import TransientStageError, execute_stage
@@ -14,6 +14,24 @@ from workers.celery_app import app
 
 log = logging.getLogger("puppeteer3d.worker")
 _backend = None
+
+
+@worker_init.connect
+def _preload(sender=None, **_):
+    """In a prefork worker's main process, before the pool forks: torch and the stages' libraries are imported
+    once, so each child, including one that replaces a child lost to a crash, a SIGKILL or memory recycling,
+    starts without ~2 s of imports (far more on a cold disk). One BLAS/OpenMP thread from the start: no thread
+    pool exists at the fork for a child to inherit broken."""
+    from celery.concurrency import get_implementation
+    from celery.concurrency.prefork import TaskPool
+
+    pool = get_implementation(sender.pool_cls)
+    if not (isinstance(pool, type) and issubclass(pool, TaskPool)):
+        return  # the threads pool (webhooks) runs no stage
+    os.environ["OMP_NUM_THREADS"] = "1"
+    import torch  # noqa: F401
+    import services.assets.mesh_io  # noqa: F401
+    import services.pipeline.stages  # noqa: F401
 
 
 @worker_process_init.connect

@@ -4,6 +4,7 @@ Each test prints one row of the report table: test | injected | jobs lost | jobs
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import httpx
 import pytest
@@ -53,6 +54,7 @@ def assert_exactly_once(stack: Stack, ids: list[str], stages=("skeleton", "skin"
     return dupes
 
 
+@pytest.mark.timeout(480)
 def test_sigkill_mid_stage_for_a_batch(make_stack):
     """The worker process running a stage is SIGKILLed right after the stage wrote its first output (a half-done
     stage: skin has written rig.txt but not rigged.glb). Every job must still succeed once, with the outputs of an
@@ -65,9 +67,11 @@ def test_sigkill_mid_stage_for_a_batch(make_stack):
     baseline = stack.wait_all([baseline_id], 180)[baseline_id]
     assert baseline["status"] == "succeeded" and baseline["attempts"] == 1, baseline
     expected = outputs_by_name(baseline)
+    for proc in stack.workers.values():  # torch was imported once in the node, before the fork, not per child
+        assert "libtorch_cpu" in Path(f"/proc/{proc.pid}/maps").read_text()
     (stack.fault_dir / "arm").touch()
     ids = [stack.submit_rig(upload) for _ in range(3)]
-    done = stack.wait_all(ids, 240)
+    done = stack.wait_all(ids, 360)  # six replaced children; a slow CI machine took over 240 s
     kills = [e for e in stack.events() if e["event"] == "kill"]
     assert len(kills) == 2 * len(ids), kills  # each stage of each job was killed once
     lost = sum(done[i]["status"] != "succeeded" for i in ids)
