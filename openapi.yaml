@@ -922,6 +922,22 @@ components:
             format: date-time
           - type: 'null'
           title: Expires At
+        method:
+          anyOf:
+          - type: string
+            enum:
+            - model
+            - geometric
+            - official
+          - type: 'null'
+          title: Method
+          description: 'Rig outputs: the method that made them (what ''auto'' chose); null for other outputs'
+        checkpoint:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Checkpoint
+          description: 'With method ''model'' or ''official'': the checkpoint used (e.g. ''skin-v1'')'
       type: object
       required:
       - name

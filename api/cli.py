@@ -121,9 +121,12 @@ def _rig(args) -> int:
     from services.pipeline.rigging import rig_mesh
 
     mesh = load_mesh(args.mesh)
-    rig = rig_mesh(mesh, args.skeleton, args.skin, max_joints=args.max_joints, decoding=args.skeleton_decoding)
+    rig, chosen = rig_mesh(mesh, args.skeleton, args.skin, max_joints=args.max_joints,
+                           decoding=args.skeleton_decoding)
     write_glb(mesh, rig, args.output, influences=args.influences)
-    print(f"{args.output}: {len(mesh.vertices)} vertices, {rig.num_joints} joints")
+    made_by = ", ".join(f"{kind} {c.method}" + (f" ({c.checkpoint_name})" if c.checkpoint else "")
+                        for kind, c in chosen.items())
+    print(f"{args.output}: {len(mesh.vertices)} vertices, {rig.num_joints} joints; {made_by}")
     return 0
 
 

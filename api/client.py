@@ -46,6 +46,8 @@ class Output(TypedDict):
     sha256: str
     url: str
     expires_at: str | None
+    method: str | None  # rig outputs: 'model' | 'geometric' | 'official'
+    checkpoint: str | None
 
 
 class JobError(TypedDict):

@@ -89,6 +89,10 @@ class Output(BaseModel):
     sha256: str
     url: str
     expires_at: datetime | None = None
+    method: Literal["model", "geometric", "official"] | None = Field(
+        None, description="Rig outputs: the method that made them (what 'auto' chose); null for other outputs")
+    checkpoint: str | None = Field(
+        None, description="With method 'model' or 'official': the checkpoint used (e.g. 'skin-v1')")
 
 
 class Job(BaseModel):

@@ -58,7 +58,7 @@ def _measure(level: int, camera: str) -> dict:
     mesh = trimesh.Trimesh(V, F, process=False)
     rss.part = "rig"
     t0 = time.perf_counter()
-    rig = rig_mesh(mesh, "geometric", "geometric")
+    rig, _ = rig_mesh(mesh, "geometric", "geometric")
     rig_s = time.perf_counter() - t0
 
     def progress(p: float) -> None:  # animate's progress: camera to 5, evidence to 15, fit to 95, report

@@ -49,7 +49,8 @@ def job_body(request: Request, be, job, state: tuple[int | None, int | None] = (
         else:
             expires = datetime.now(timezone.utc) + timedelta(seconds=be.settings.limits.presign_expiry_s)
         outputs.append({"name": o["name"], "kind": o["kind"], "media_type": o["media_type"], "bytes": o["bytes"],
-                        "sha256": o["sha256"], "url": url, "expires_at": expires})
+                        "sha256": o["sha256"], "url": url, "expires_at": expires, "method": o.get("method"),
+                        "checkpoint": o.get("checkpoint")})
     body = Job(id=job.id, type=str(job.type), status=str(job.status), stage=job.stage, progress=job.progress,
                queue_position=queue_position, eta_seconds=eta, attempts=job.attempts, inputs=job.inputs or {},
                options=job.options or {}, outputs=outputs,

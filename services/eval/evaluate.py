@@ -203,8 +203,8 @@ def resolve_predictor(task: str, spec: str) -> Callable:
         from services.pipeline.rigging import make_skeleton, make_weights
 
         if task == "skeleton":
-            return lambda mesh: make_skeleton(mesh, "official")
-        return lambda mesh, rig: make_weights(mesh, rig, "official")
+            return lambda mesh: make_skeleton(mesh, "official")[0]
+        return lambda mesh, rig: make_weights(mesh, rig, "official")[0]
     if spec == "default" and task == "skeleton":
         from services.skeleton.predict import default_checkpoint, predict_default
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from services.settings import Settings
@@ -32,11 +33,6 @@ class GenerationFailed(ValueError):
 def installed_checkpoint(kind: str, settings: Settings) -> Path | None:
     """The newest ``models/{kind}-*/model.pt``, or None."""
     return _listing(kind, settings)[0]
-
-
-def official_checkpoint(kind: str, settings: Settings) -> Path | None:
-    """The official Puppeteer ``.pth`` of ``kind`` in ``models/official/``, or None."""
-    return _listing(kind, settings)[2]
 
 
 def preferred_by_auto(checkpoint: Path) -> bool:
@@ -78,19 +74,39 @@ def _listing(kind: str, settings: Settings) -> tuple[Path | None, bool, Path | N
     return entry[1:]
 
 
-def resolve(kind: str, requested: str, settings: Settings) -> str:
-    """kind 'skeleton' | 'skin'; requested 'auto' | 'model' | 'geometric' | 'official' -> 'model' | 'geometric' |
-    'official'."""
+@dataclass(frozen=True)
+class Chosen:
+    """The method a stage runs for one job, as its outputs report it: ``method`` 'model' | 'geometric' |
+    'official', and ``checkpoint`` the file it loads (None for geometric)."""
+    method: str
+    checkpoint: Path | None = None
+
+    @property
+    def checkpoint_name(self) -> str | None:
+        """Ours by folder ('skin-v1'), official ones by file name."""
+        if self.checkpoint is None:
+            return None
+        return self.checkpoint.name if self.method == "official" else self.checkpoint.parent.name
+
+
+def choose(kind: str, requested: str, settings: Settings) -> Chosen:
+    """kind 'skeleton' | 'skin'; requested 'auto' | 'model' | 'geometric' | 'official' -> the method and file,
+    from one listing of the models folder."""
     if requested == "geometric":
-        return "geometric"
+        return Chosen("geometric")
     checkpoint, auto, official = _listing(kind, settings)
     if requested == "official":
         if official is None:
             raise MethodUnavailable(f"no official Puppeteer {kind} checkpoint in {Path(settings.models_dir) / 'official'} "
                                     f"(expected {OFFICIAL_GLOBS[kind].split('/')[-1]}); use 'auto' or 'geometric'")
-        return "official"
+        return Chosen("official", official)
     if requested == "model":
         if checkpoint is None:
             raise MethodUnavailable(f"no {kind} checkpoint is installed in {settings.models_dir}; use 'geometric' or 'auto'")
-        return "model"
-    return "model" if auto else "geometric"
+        return Chosen("model", checkpoint)
+    return Chosen("model", checkpoint) if auto else Chosen("geometric")
+
+
+def resolve(kind: str, requested: str, settings: Settings) -> str:
+    """-> 'model' | 'geometric' | 'official' (see :func:`choose`)."""
+    return choose(kind, requested, settings).method

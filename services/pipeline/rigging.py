@@ -23,54 +23,57 @@ def _official_model(kind: str, path: str, mtime: float):
     return load_official_skin(path)
 
 
-def official_model(kind: str, settings: Settings):
-    path = methods.official_checkpoint(kind, settings)
+def official_model(kind: str, path: Path):
     return _official_model(kind, str(path), Path(path).stat().st_mtime)
 
 
 def make_skeleton(mesh, requested: str = "auto", *, max_joints: int = 64, decoding: str = "constrained",
-                  settings: Settings | None = None) -> Rig:
-    """mesh: trimesh.Trimesh -> Rig without weights. ``decoding`` (official weights only): 'constrained' adds our
-    grammar mask and deterministic root to the official greedy decoding (no generation can fail), 'exact'
-    reproduces the official outputs."""
-    method = methods.resolve("skeleton", requested, settings or Settings())
-    if method == "official":
+                  settings: Settings | None = None) -> tuple[Rig, methods.Chosen]:
+    """mesh: trimesh.Trimesh -> (Rig without weights, the method that made it). ``decoding`` (official weights
+    only): 'constrained' adds our grammar mask and deterministic root to the official greedy decoding (no
+    generation can fail), 'exact' reproduces the official outputs."""
+    chosen = methods.choose("skeleton", requested, settings or Settings())
+    if chosen.method == "official":
         from services.official.skeleton import official_skeleton
 
-        model = official_model("skeleton", settings or Settings())
         try:
-            return official_skeleton(mesh, model, grammar=decoding == "constrained").validate()
+            rig = official_skeleton(mesh, official_model("skeleton", chosen.checkpoint),
+                                    grammar=decoding == "constrained").validate()
         except ValueError as exc:  # exact official decoding can end without a usable skeleton
             raise methods.GenerationFailed(f"{exc}; skeleton_decoding 'constrained' cannot fail this way") from None
-    if method == "model":
+    elif chosen.method == "model":
         from services.skeleton.predict import predict_skeleton
 
-        checkpoint = methods.installed_checkpoint("skeleton", settings or Settings())
-        return predict_skeleton(mesh, checkpoint, max_joints=max_joints).validate()
-    from services.skeleton.geometric import geometric_skeleton
+        rig = predict_skeleton(mesh, chosen.checkpoint, max_joints=max_joints).validate()
+    else:
+        from services.skeleton.geometric import geometric_skeleton
 
-    return geometric_skeleton(mesh, max_joints=max_joints).validate()
+        rig = geometric_skeleton(mesh, max_joints=max_joints).validate()
+    return rig, chosen
 
 
-def make_weights(mesh, rig: Rig, requested: str = "auto", *, settings: Settings | None = None) -> np.ndarray:
-    """mesh with V vertices, rig with J joints -> (V, J) float32 weights, rows summing to 1."""
-    method = methods.resolve("skin", requested, settings or Settings())
-    if method == "official":
+def make_weights(mesh, rig: Rig, requested: str = "auto", *,
+                 settings: Settings | None = None) -> tuple[np.ndarray, methods.Chosen]:
+    """mesh with V vertices, rig with J joints -> ((V, J) float32 weights, rows summing to 1; the method)."""
+    chosen = methods.choose("skin", requested, settings or Settings())
+    if chosen.method == "official":
         from services.official.skinning import official_skin_weights
 
-        return official_skin_weights(mesh, rig, official_model("skin", settings or Settings()))
-    if method == "model":
+        weights = official_skin_weights(mesh, rig, official_model("skin", chosen.checkpoint))
+    elif chosen.method == "model":
         from services.skinning.predict import predict_weights
 
-        checkpoint = methods.installed_checkpoint("skin", settings or Settings())
-        return predict_weights(mesh, rig, checkpoint)
-    from services.skinning.geometric import geometric_weights
+        weights = predict_weights(mesh, rig, chosen.checkpoint)
+    else:
+        from services.skinning.geometric import geometric_weights
 
-    return geometric_weights(mesh, rig)
+        weights = geometric_weights(mesh, rig)
+    return weights, chosen
 
 
 def rig_mesh(mesh, skeleton: str = "auto", skin: str = "auto", *, max_joints: int = 64,
-             decoding: str = "constrained", settings: Settings | None = None) -> Rig:
-    rig = make_skeleton(mesh, skeleton, max_joints=max_joints, decoding=decoding, settings=settings)
-    rig.weights = make_weights(mesh, rig, skin, settings=settings)
-    return rig.validate(num_vertices=len(mesh.vertices))
+             decoding: str = "constrained", settings: Settings | None = None) -> tuple[Rig, dict[str, methods.Chosen]]:
+    """-> (the validated rig, {"skeleton": method, "skin": method})."""
+    rig, skeleton_method = make_skeleton(mesh, skeleton, max_joints=max_joints, decoding=decoding, settings=settings)
+    rig.weights, skin_method = make_weights(mesh, rig, skin, settings=settings)
+    return rig.validate(num_vertices=len(mesh.vertices)), {"skeleton": skeleton_method, "skin": skin_method}

@@ -12,7 +12,9 @@ import time
 from pathlib import Path
 
 from services.pipeline import flow
+from services.pipeline.methods import Chosen
 from services.storage.blob_keys import job_key
+from services.storage.records import JobOutput
 
 log = logging.getLogger("puppeteer3d.pipeline")
 
@@ -64,12 +66,17 @@ class StageContext:
             shutil.copyfileobj(src, out, 1 << 20)
         return dest
 
-    def put_output(self, name: str, kind: str, media_type: str, data: bytes | Path) -> None:
+    def put_output(self, name: str, kind: str, media_type: str, data: bytes | Path, *,
+                   made_by: Chosen | None = None) -> None:
+        """``made_by``: the skeleton or skin method behind a rig output, reported with it."""
         key = job_key(self.job.id, self.stage, name)
         payload = Path(data).read_bytes() if isinstance(data, Path) else data
         info = self.blobs.put_bytes(key, payload, media_type)
-        self.store.add_output(self.job.id, {"name": name, "kind": kind, "media_type": media_type,
-                                            "blob_key": key, "bytes": info.bytes, "sha256": info.sha256})
+        entry = JobOutput(name=name, kind=kind, media_type=media_type, blob_key=key, bytes=info.bytes,
+                          sha256=info.sha256)
+        if made_by is not None:
+            entry.update(method=made_by.method, checkpoint=made_by.checkpoint_name)
+        self.store.add_output(self.job.id, entry)
 
     def progress(self, stage_percent: float) -> None:
         """Record progress (throttled to twice a second) and stop if the job was cancelled."""

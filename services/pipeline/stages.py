@@ -43,11 +43,11 @@ def skeleton_stage(ctx: StageContext) -> None:
 
     mesh = _mesh_input(ctx)
     ctx.progress(10)
-    rig = _method(make_skeleton, mesh, ctx.options.get("skeleton", "auto"),
-                  max_joints=int(ctx.options.get("max_joints", 64)),
-                  decoding=ctx.options.get("skeleton_decoding", "constrained"), settings=ctx.settings)
+    rig, chosen = _method(make_skeleton, mesh, ctx.options.get("skeleton", "auto"),
+                          max_joints=int(ctx.options.get("max_joints", 64)),
+                          decoding=ctx.options.get("skeleton_decoding", "constrained"), settings=ctx.settings)
     ctx.progress(90)
-    ctx.put_output("skeleton.txt", "skeleton", "text/plain", format_rignet(rig).encode())
+    ctx.put_output("skeleton.txt", "skeleton", "text/plain", format_rignet(rig).encode(), made_by=chosen)
 
 
 def skin_stage(ctx: StageContext) -> None:
@@ -58,15 +58,15 @@ def skin_stage(ctx: StageContext) -> None:
     mesh = _mesh_input(ctx)
     rig = parse_rignet(ctx.fetch_output("skeleton.txt").read_text())
     ctx.progress(10)
-    rig.weights = _method(make_weights, mesh, rig, ctx.options.get("skin", "auto"), settings=ctx.settings)
+    rig.weights, chosen = _method(make_weights, mesh, rig, ctx.options.get("skin", "auto"), settings=ctx.settings)
     rig.validate(num_vertices=len(mesh.vertices))
     ctx.progress(70)
     data = _encode(encode_glb, mesh, rig, influences=int(ctx.options.get("influences", 4)))
     # The output gate: nothing that fails the Khronos validator is ever published.
     assert_valid(validate_glb(data))
     ctx.progress(95)
-    ctx.put_output("rig.txt", "rig", "text/plain", format_rignet(rig).encode())
-    ctx.put_output("rigged.glb", "rigged_mesh", GLB, data)
+    ctx.put_output("rig.txt", "rig", "text/plain", format_rignet(rig).encode(), made_by=chosen)
+    ctx.put_output("rigged.glb", "rigged_mesh", GLB, data, made_by=chosen)
 
 
 def animate_stage(ctx: StageContext) -> None:

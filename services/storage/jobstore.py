@@ -535,6 +535,8 @@ class JobStore:
                 bytes=output["bytes"],
                 sha256=output["sha256"],
             )
+            if "method" in output:
+                entry.update(method=output["method"], checkpoint=output.get("checkpoint"))
             names = [item["name"] for item in row.outputs]
             outputs = list(row.outputs)  # a new list, so the ORM sees the JSON change
             if entry["name"] in names:

@@ -4,7 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from datetime import datetime
 from enum import StrEnum
-from typing import Any, NamedTuple, TypedDict
+from typing import Any, NamedTuple, NotRequired, TypedDict
 
 
 class JobStatus(StrEnum):
@@ -90,6 +90,10 @@ class JobOutput(TypedDict):
     blob_key: str
     bytes: int
     sha256: str
+    # rig outputs: the skeleton or skin method that made them ('model' | 'geometric' | 'official') and its
+    # checkpoint ('skin-v1', an official file name; None for geometric)
+    method: NotRequired[str]
+    checkpoint: NotRequired[str | None]
 
 
 @dataclass(frozen=True)

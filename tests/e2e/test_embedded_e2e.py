@@ -5,6 +5,8 @@ import hashlib
 import pytest
 
 from services.assets.gltf_validator import validate_glb
+from services.pipeline import methods
+from services.settings import Settings
 from tests.e2e.service import REPO, Service
 
 
@@ -26,6 +28,12 @@ def test_rig_the_bundled_example_through_the_service(service, tmp_path):
     assert done["progress"] == 100 and done["attempts"] == 1 and done["finished_at"]
     outputs = {o["name"]: o for o in done["outputs"]}
     assert {"rigged.glb", "rig.txt", "skeleton.txt"} <= set(outputs)
+    # each rig output says which method 'auto' chose (by models/*/metrics.json) and which checkpoint it loaded
+    for names, kind in ((["skeleton.txt"], "skeleton"), (["rig.txt", "rigged.glb"], "skin")):
+        chosen = methods.choose(kind, "auto", Settings(models_dir=REPO / "models"))
+        assert all((outputs[n]["method"], outputs[n]["checkpoint"]) == (chosen.method, chosen.checkpoint_name)
+                   for n in names), (kind, [outputs[n] for n in names])
+    assert outputs["rig.txt"]["checkpoint"] == "skin-v1"
     glb = service.client.get(outputs["rigged.glb"]["url"])
     assert glb.status_code == 200 and glb.headers["content-type"] == "model/gltf-binary"
     assert hashlib.sha256(glb.content).hexdigest() == outputs["rigged.glb"]["sha256"]

@@ -248,12 +248,15 @@ def test_rig_job_lifecycle(store: JobStore, clock: FakeClock) -> None:
     assert job(store, created.id).next_stage == "skin"
     assert store.start_stage(created.id, "skin")
     assert store.add_output(created.id, output("rig.glb"))
-    assert store.add_output(created.id, output("rig.glb", size=99))  # a redelivery rewrote it
+    # a redelivery rewrote it, with the method that made it
+    assert store.add_output(created.id, {**output("rig.glb", size=99), "method": "model", "checkpoint": "skin-v1"})
     clock.advance(seconds=60)
     assert store.complete_stage(created.id, "skin", None)
     done = job(store, created.id)
     assert done.status is JobStatus.SUCCEEDED and done.progress == 100 and done.attempts == 1
     assert [(o["name"], o["bytes"]) for o in done.outputs] == [("joints.txt", 10), ("rig.glb", 99)]
+    assert "method" not in done.outputs[0] and (done.outputs[1]["method"], done.outputs[1]["checkpoint"]) == (
+        "model", "skin-v1")
     assert done.finished_at == T0 + timedelta(seconds=65)
     assert done.expires_at == done.finished_at + timedelta(days=3)  # retention counts from the end at the latest
     assert done.updated_at == done.finished_at and done.version == 9  # one bump per visible change

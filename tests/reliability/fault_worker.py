@@ -52,8 +52,8 @@ def install() -> None:
 
     put_output = runner.StageContext.put_output
 
-    def killing_put_output(self, name, kind, media_type, data):
-        put_output(self, name, kind, media_type, data)
+    def killing_put_output(self, name, kind, media_type, data, **kwargs):
+        put_output(self, name, kind, media_type, data, **kwargs)
         if _should_kill(self.job.id, self.stage):
             log_event(event="kill", job=self.job.id, stage=self.stage, after=name)
             os.kill(os.getpid(), signal.SIGKILL)

@@ -41,8 +41,9 @@ def test_official_is_refused_until_the_file_is_installed(settings):
 def test_a_dropped_in_skeleton_checkpoint_rigs_a_mesh(settings):
     install(settings, "tiny_skeleton.pth", "puppeteer_skeleton_w_diverse_pose.pth")
     mesh = load_mesh(FISH)
-    rig = make_skeleton(mesh, "official", settings=settings)  # constrained decoding: cannot fail
+    rig, chosen = make_skeleton(mesh, "official", settings=settings)  # constrained decoding: cannot fail
     assert rig.meta["skeleton_method"] == "official" and rig.num_joints >= 2
+    assert chosen.checkpoint_name == "puppeteer_skeleton_w_diverse_pose.pth"
     # back in the mesh frame: inside the cube the official frame maps to (centre +- half the longest side)
     centre, half = mesh.bounds.mean(axis=0), (mesh.bounds[1] - mesh.bounds[0]).max() / 2
     assert np.all(np.abs(rig.joints - centre) <= half * 1.01)
@@ -55,6 +56,7 @@ def test_a_dropped_in_skin_checkpoint_weights_a_rig(settings):
     install(settings, "tiny_skin_depth1.pth", "puppeteer_skin_w_diverse_pose_depth1.pth")
     mesh = load_mesh(FISH)
     rig = geometric_skeleton(mesh, max_joints=12)
-    weights = make_weights(mesh, rig, "official", settings=settings)
+    weights, chosen = make_weights(mesh, rig, "official", settings=settings)
+    assert (chosen.method, chosen.checkpoint_name) == ("official", "puppeteer_skin_w_diverse_pose_depth1.pth")
     assert weights.shape == (len(mesh.vertices), rig.num_joints) and np.all(weights >= 0)
     np.testing.assert_allclose(weights.sum(axis=1), 1.0, atol=1e-5)
