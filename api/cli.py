@@ -123,7 +123,8 @@ def _rig(args) -> int:
     mesh = load_mesh(args.mesh)
     rig, chosen = rig_mesh(mesh, args.skeleton, args.skin, max_joints=args.max_joints,
                            decoding=args.skeleton_decoding)
-    write_glb(mesh, rig, args.output, influences=args.influences)
+    write_glb(mesh, rig, args.output, influences=args.influences,
+              extras={"puppeteer3d": {kind: c.as_dict() for kind, c in chosen.items()}})
     made_by = ", ".join(f"{kind} {c.method}" + (f" ({c.checkpoint_name})" if c.checkpoint else "")
                         for kind, c in chosen.items())
     print(f"{args.output}: {len(mesh.vertices)} vertices, {rig.num_joints} joints; {made_by}")

@@ -281,9 +281,11 @@ def _add_animation(b: _Builder, rig: Rig, motion: Motion) -> None:
 
 
 def encode_glb(
-    mesh: trimesh.Trimesh, rig: Rig, motion: Motion | None = None, influences: int = 4, weight_format: str = "uint16"
+    mesh: trimesh.Trimesh, rig: Rig, motion: Motion | None = None, influences: int = 4, weight_format: str = "uint16",
+    extras: dict | None = None,
 ) -> tuple[bytes, dict]:
-    """Build the GLB in memory. ``mesh`` has V vertices and ``rig.weights`` is (V, J).
+    """Build the GLB in memory. ``mesh`` has V vertices and ``rig.weights`` is (V, J). ``extras`` (JSON values)
+    becomes ``asset.extras``.
 
     Returns (GLB bytes, summary) with summary keys ``bytes``, ``sha256``, ``vertices``, ``faces``, ``joints``,
     ``primitives``, ``materials``, ``textures``, ``influences``, ``weight_format``, ``max_weight_error`` (largest
@@ -296,6 +298,8 @@ def encode_glb(
         raise ValueError("the rig has no skin weights")
     J = rig.num_joints
     b = _Builder()
+    if extras:
+        b.gltf.asset.extras = extras
     uv, colors, parts = _surface(mesh)
 
     positions = np.asarray(mesh.vertices, dtype=np.float32)
@@ -378,10 +382,11 @@ def write_glb(
     motion: Motion | None = None,
     influences: int = 4,
     weight_format: str = "uint16",
+    extras: dict | None = None,
 ) -> dict:
     """Write the GLB to a path (atomically: a temporary file in the same folder, then rename) or to a binary file
     object. Returns :func:`encode_glb`'s summary, plus ``path`` when a path was given."""
-    data, summary = encode_glb(mesh, rig, motion, influences, weight_format)
+    data, summary = encode_glb(mesh, rig, motion, influences, weight_format, extras)
     if hasattr(path_or_file, "write"):
         path_or_file.write(data)
         return summary

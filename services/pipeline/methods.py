@@ -88,6 +88,10 @@ class Chosen:
             return None
         return self.checkpoint.name if self.method == "official" else self.checkpoint.parent.name
 
+    def as_dict(self) -> dict[str, str]:
+        """As a job output and a rigged GLB's ``asset.extras.puppeteer3d`` report it (no checkpoint: geometric)."""
+        return {"method": self.method} | ({"checkpoint": self.checkpoint_name} if self.checkpoint else {})
+
 
 def choose(kind: str, requested: str, settings: Settings) -> Chosen:
     """kind 'skeleton' | 'skin'; requested 'auto' | 'model' | 'geometric' | 'official' -> the method and file,

@@ -75,7 +75,7 @@ class StageContext:
         entry = JobOutput(name=name, kind=kind, media_type=media_type, blob_key=key, bytes=info.bytes,
                           sha256=info.sha256)
         if made_by is not None:
-            entry.update(method=made_by.method, checkpoint=made_by.checkpoint_name)
+            entry.update(made_by.as_dict())
         self.store.add_output(self.job.id, entry)
 
     def progress(self, stage_percent: float) -> None:

@@ -56,12 +56,18 @@ def skin_stage(ctx: StageContext) -> None:
     from services.assets.rignet import format_rignet, parse_rignet
 
     mesh = _mesh_input(ctx)
-    rig = parse_rignet(ctx.fetch_output("skeleton.txt").read_text())
+    job = ctx.store.get_job_by_id(ctx.job.id)
+    rig = parse_rignet(ctx.fetch_output("skeleton.txt", job).read_text())
     ctx.progress(10)
     rig.weights, chosen = _method(make_weights, mesh, rig, ctx.options.get("skin", "auto"), settings=ctx.settings)
     rig.validate(num_vertices=len(mesh.vertices))
     ctx.progress(70)
-    data = _encode(encode_glb, mesh, rig, influences=int(ctx.options.get("influences", 4)))
+    # the GLB says what made it, as the job's outputs do (skin only when an earlier version made the skeleton)
+    skeleton = next(o for o in job.outputs if o["name"] == "skeleton.txt")
+    made_by = {"skeleton": {k: skeleton[k] for k in ("method", "checkpoint") if skeleton.get(k)},
+               "skin": chosen.as_dict()}
+    data = _encode(encode_glb, mesh, rig, influences=int(ctx.options.get("influences", 4)),
+                   extras={"puppeteer3d": {k: v for k, v in made_by.items() if v}})
     # The output gate: nothing that fails the Khronos validator is ever published.
     assert_valid(validate_glb(data))
     ctx.progress(95)

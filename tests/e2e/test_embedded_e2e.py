@@ -2,6 +2,7 @@
 example, rig it, poll, download the GLB, and validate it with the Khronos glTF-Validator."""
 import hashlib
 
+import pygltflib
 import pytest
 
 from services.assets.gltf_validator import validate_glb
@@ -39,6 +40,9 @@ def test_rig_the_bundled_example_through_the_service(service, tmp_path):
     assert hashlib.sha256(glb.content).hexdigest() == outputs["rigged.glb"]["sha256"]
     report = validate_glb(glb.content)
     assert report["issues"]["numErrors"] == 0, report["issues"]["messages"][:5]
+    made_by = pygltflib.GLTF2.load_from_bytes(glb.content).asset.extras["puppeteer3d"]  # so does the GLB
+    assert made_by == {k: {f: outputs[n][f] for f in ("method", "checkpoint") if outputs[n][f]}
+                       for k, n in (("skeleton", "skeleton.txt"), ("skin", "rigged.glb"))}
     # the texture of the input survives into the rigged GLB
     assert report["info"]["resources"] and any(r.get("image") for r in report["info"]["resources"])
 

@@ -6,6 +6,7 @@ import io
 import os
 
 import numpy as np
+import pygltflib as gl
 import pytest
 import torch
 import trimesh
@@ -359,6 +360,15 @@ def test_write_to_path_is_atomic(tmp_path):
     buf = io.BytesIO()
     write_glb(CHAIN_MESH, CHAIN_RIG, buf)
     assert buf.getvalue() == before
+
+
+def test_extras_are_the_assets_and_validate():
+    made_by = {"puppeteer3d": {"skeleton": {"method": "geometric"},
+                               "skin": {"method": "model", "checkpoint": "skin-v1"}}}
+    data, _ = encode_glb(CHAIN_MESH, CHAIN_RIG, extras=made_by)
+    assert gl.GLTF2.load_from_bytes(data).asset.extras == made_by
+    assert_valid(validate_many([data])[0], max_warnings=0)
+    assert not gl.GLTF2.load_from_bytes(encode_glb(CHAIN_MESH, CHAIN_RIG)[0]).asset.extras
 
 
 def test_rejects_rig_without_weights_or_mismatched_motion():
