@@ -118,13 +118,14 @@ def _sweeper(args) -> int:
 def _rig(args) -> int:
     from services.assets.glb_writer import write_glb
     from services.assets.mesh_io import load_mesh
+    from services.pipeline.methods import glb_extras
     from services.pipeline.rigging import rig_mesh
 
     mesh = load_mesh(args.mesh)
     rig, chosen = rig_mesh(mesh, args.skeleton, args.skin, max_joints=args.max_joints,
                            decoding=args.skeleton_decoding)
     write_glb(mesh, rig, args.output, influences=args.influences,
-              extras={"puppeteer3d": {kind: c.as_dict() for kind, c in chosen.items()}})
+              extras=glb_extras({kind: c.as_dict() for kind, c in chosen.items()}))
     made_by = ", ".join(f"{kind} {c.method}" + (f" ({c.checkpoint_name})" if c.checkpoint else "")
                         for kind, c in chosen.items())
     print(f"{args.output}: {len(mesh.vertices)} vertices, {rig.num_joints} joints; {made_by}")

@@ -93,6 +93,17 @@ class Chosen:
         return {"method": self.method} | ({"checkpoint": self.checkpoint_name} if self.checkpoint else {})
 
 
+def reported(output: dict) -> dict[str, str]:
+    """A job output's method fields, as :meth:`Chosen.as_dict` gave them ({} for an output without them)."""
+    return {key: output[key] for key in ("method", "checkpoint") if output.get(key)}
+
+
+def glb_extras(made_by: dict[str, dict[str, str]]) -> dict:
+    """{"skeleton": ..., "skin": ...} as :meth:`Chosen.as_dict` gives them (empty ones left out) -> a rigged GLB's
+    ``asset.extras``."""
+    return {"puppeteer3d": {kind: fields for kind, fields in made_by.items() if fields}}
+
+
 def choose(kind: str, requested: str, settings: Settings) -> Chosen:
     """kind 'skeleton' | 'skin'; requested 'auto' | 'model' | 'geometric' | 'official' -> the method and file,
     from one listing of the models folder."""

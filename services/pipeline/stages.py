@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import json
 
-from services.pipeline.methods import GenerationFailed, MethodUnavailable
+from services.pipeline.methods import GenerationFailed, MethodUnavailable, glb_extras, reported
 from services.pipeline.rigging import make_skeleton, make_weights
 from services.pipeline.runner import Cancelled, StageContext, StageFailed
 
@@ -64,10 +64,8 @@ def skin_stage(ctx: StageContext) -> None:
     ctx.progress(70)
     # the GLB says what made it, as the job's outputs do (skin only when an earlier version made the skeleton)
     skeleton = next(o for o in job.outputs if o["name"] == "skeleton.txt")
-    made_by = {"skeleton": {k: skeleton[k] for k in ("method", "checkpoint") if skeleton.get(k)},
-               "skin": chosen.as_dict()}
-    data = _encode(encode_glb, mesh, rig, influences=int(ctx.options.get("influences", 4)),
-                   extras={"puppeteer3d": {k: v for k, v in made_by.items() if v}})
+    extras = glb_extras({"skeleton": reported(skeleton), "skin": chosen.as_dict()})
+    data = _encode(encode_glb, mesh, rig, influences=int(ctx.options.get("influences", 4)), extras=extras)
     # The output gate: nothing that fails the Khronos validator is ever published.
     assert_valid(validate_glb(data))
     ctx.progress(95)
