@@ -151,7 +151,7 @@ def _animate(args) -> int:
             depth = DepthModel(args.depth_model, DepthModelConfig(output=args.depth_output))
         motion, report, preview = animate(asset.mesh, asset.rig, args.video, camera=args.camera, fps=args.fps,
                                           max_seconds=args.max_seconds, progress=progress, depth=depth)
-    write_glb(asset.mesh, asset.rig, args.output, motion=motion)
+    write_glb(asset.mesh, asset.rig, args.output, motion=motion, extras=asset.extras)
     out = Path(args.output)
     out.with_suffix(".preview.mp4").write_bytes(preview)
     out.with_suffix(".report.json").write_text(json.dumps(report, indent=2))

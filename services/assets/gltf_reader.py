@@ -92,7 +92,8 @@ class Clip:
 class SkinnedAsset:
     """``mesh`` (V vertices) in the bind pose, in the file's world frame; ``rig`` with weights (V, J) in the same
     frame; ``clips`` sampled per rig joint; ``joint_nodes`` (J,) the glTF node index of each rig joint;
-    ``skipped_meshes`` names of static meshes left out; ``notes`` the policies that fired (see module doc)."""
+    ``skipped_meshes`` names of static meshes left out; ``notes`` the policies that fired (see module doc);
+    ``extras`` the file's ``asset.extras`` when it is a JSON object (a rigged GLB of ours: what made the rig)."""
 
     mesh: trimesh.Trimesh
     rig: Rig
@@ -100,6 +101,7 @@ class SkinnedAsset:
     joint_nodes: np.ndarray
     skipped_meshes: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    extras: dict = field(default_factory=dict)
 
 
 def _bad(code: str, message: str) -> AssetError:
@@ -835,7 +837,9 @@ def read_skinned(source: str | os.PathLike | bytes, fps: float = 30.0, load_clip
     except RigError as e:
         raise _bad("glb_corrupt", f"the file's skeleton does not make a valid rig: {e}") from None
     clips = _sample_clips(doc, tree, joint_nodes, binds, fps) if load_clips else []
-    return SkinnedAsset(mesh, rig, clips, np.asarray(joint_nodes, dtype=np.int64), skipped, notes)
+    extras = doc.header.get("asset", {}).get("extras") if isinstance(doc.header.get("asset"), dict) else None
+    return SkinnedAsset(mesh, rig, clips, np.asarray(joint_nodes, dtype=np.int64), skipped, notes,
+                        extras if isinstance(extras, dict) else {})
 
 
 def _parents_first(parents: np.ndarray) -> list[int]:

@@ -101,7 +101,8 @@ def animate_stage(ctx: StageContext) -> None:
     except AnimationCancelled:
         raise Cancelled() from None
     ctx.check_cancel()
-    data = _encode(encode_glb, asset.mesh, asset.rig, motion=motion)
+    # the rig's asset.extras go on (ours: what made the skeleton and the weights)
+    data = _encode(encode_glb, asset.mesh, asset.rig, motion=motion, extras=asset.extras)
     assert_valid(validate_glb(data))
     ctx.put_output("animated.glb", "animated_mesh", GLB, data)
     ctx.put_output("preview.mp4", "preview_video", "video/mp4", preview)

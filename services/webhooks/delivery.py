@@ -15,6 +15,7 @@ from urllib.parse import urlsplit
 
 import httpx
 
+from services.pipeline.methods import reported
 from services.storage.clock import utc_now
 from services.storage.webhooks import WebhookStore
 from services.webhooks import signing
@@ -76,7 +77,9 @@ def event_payload(job, event: str) -> str:
     data = {"id": job.id, "type": str(job.type.value if hasattr(job.type, "value") else job.type),
             "status": str(job.status.value if hasattr(job.status, "value") else job.status),
             "error": {"code": job.error_code, "message": job.error_message or ""} if job.error_code else None,
-            "outputs": [{"name": o["name"], "bytes": o["bytes"], "sha256": o["sha256"]} for o in job.outputs or []],
+            # each output as the job's own view lists it, with what made it (rig outputs: method, checkpoint)
+            "outputs": [{"name": o["name"], "bytes": o["bytes"], "sha256": o["sha256"]} | reported(o)
+                        for o in job.outputs or []],
             "finished_at": job.finished_at.isoformat() if job.finished_at else None,
             "links": {"self": f"/v1/jobs/{job.id}"}}
     return json.dumps({"type": event, "timestamp": utc_now().isoformat(), "data": data}, separators=(",", ":"))

@@ -228,6 +228,10 @@ def test_webhooks_are_signed_retried_and_logged(service, receiver):
     event = json.loads(body)
     assert event["type"] == "job.succeeded" and event["data"]["id"] == job["id"]
     assert {o["name"] for o in event["data"]["outputs"]} >= {"rigged.glb"}
+    # each output says what made it, as the job's own view does (skin: geometric, as asked)
+    glb = next(o for o in event["data"]["outputs"] if o["name"] == "rigged.glb")
+    assert glb["method"] == "geometric" and "checkpoint" not in glb
+    assert next(o for o in event["data"]["outputs"] if o["name"] == "skeleton.txt")["method"] in ("model", "geometric")
 
     # rotation: the old secret stays valid for the grace period, so the next event carries both signatures
     rotated = c.post(f"/v1/webhooks/{hook['id']}:rotate-secret").json()

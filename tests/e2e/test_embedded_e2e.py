@@ -91,6 +91,10 @@ def test_pipeline_rigs_then_animates_from_the_video(service):
     report = validate_glb(glb)
     assert report["issues"]["numErrors"] == 0
     assert report["info"]["animationCount"] == 1
+    # the animated GLB still says what made its rig, as the rigged one does
+    rigged = service.client.get(outputs["rigged.glb"]["url"]).content
+    made_by = pygltflib.GLTF2.load_from_bytes(rigged).asset.extras["puppeteer3d"]
+    assert pygltflib.GLTF2.load_from_bytes(glb).asset.extras["puppeteer3d"] == made_by
     fit = service.client.get(outputs["report.json"]["url"]).json()
     assert fit["frames"] == 10 and fit["iou_mean"] > 0.8
 

@@ -64,6 +64,8 @@ def test_animate_with_a_depth_model_writes_the_glb_preview_and_report(tmp_path):
     cli("animate", rigged, REPO / "examples" / "fish" / "input.mp4", "-o", out, "--fps", "5", "--max-seconds", "1",
         "--depth-model", depth)
     assert validate_glb(out)["info"]["animationCount"] == 1
+    assert read_skinned(out, load_clips=False).extras == {"puppeteer3d": {"skeleton": {"method": "geometric"},
+                                                                          "skin": {"method": "geometric"}}}
     report = json.loads(out.with_suffix(".report.json").read_text())
     assert report["frames"] == 5 and "depth" in report["loss_curves"] and report["timings"]["depth"] > 0
     assert out.with_suffix(".preview.mp4").stat().st_size > 0

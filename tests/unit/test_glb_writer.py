@@ -369,6 +369,9 @@ def test_extras_are_the_assets_and_validate():
     assert gl.GLTF2.load_from_bytes(data).asset.extras == made_by
     assert_valid(validate_many([data])[0], max_warnings=0)
     assert not gl.GLTF2.load_from_bytes(encode_glb(CHAIN_MESH, CHAIN_RIG)[0]).asset.extras
+    # read back with the rig, so what animates it can pass them on
+    assert read_skinned(data, load_clips=False).extras == made_by
+    assert read_skinned(encode_glb(CHAIN_MESH, CHAIN_RIG)[0], load_clips=False).extras == {}
 
 
 def test_rejects_rig_without_weights_or_mismatched_motion():
