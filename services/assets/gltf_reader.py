@@ -837,7 +837,8 @@ def read_skinned(source: str | os.PathLike | bytes, fps: float = 30.0, load_clip
     except RigError as e:
         raise _bad("glb_corrupt", f"the file's skeleton does not make a valid rig: {e}") from None
     clips = _sample_clips(doc, tree, joint_nodes, binds, fps) if load_clips else []
-    extras = doc.header.get("asset", {}).get("extras") if isinstance(doc.header.get("asset"), dict) else None
+    info = doc.header.get("asset")
+    extras = info.get("extras") if isinstance(info, dict) else None
     return SkinnedAsset(mesh, rig, clips, np.asarray(joint_nodes, dtype=np.int64), skipped, notes,
                         extras if isinstance(extras, dict) else {})
 
