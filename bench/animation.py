@@ -5,6 +5,8 @@ ping-ponged to 5 s, is rendered with pyrender at 512 px and 30 fps (white or noi
 and recovered at 10 fps from the rest mesh + rig + video with a preset camera. Figures: joint position error in %
 of the bbox diagonal, silhouette IoU against the truth, jitter (joint acceleration / truth's), wall time.
 The depth figure is the part of the joint error along the viewing axis, which one view pins least.
+``--true-start`` also fits every clip with the true motion among its starts: its error is what the objective
+allows, and the plain fit's excess over it (at a higher final loss) is the start search's.
 ``--oracle-depth`` also fits every clip given its true disparity as the depth model's output: an upper bound for
 what a user's monocular depth model (``--depth-model``) can add.
 Demos: fish and crocodile (real generated videos) with camera=auto: IoU against the video masks, time.
@@ -56,7 +58,7 @@ def _row(r: dict) -> str:
     return (f"{r['case'][:38]:38s} {r['camera']:11s} {r['background']:5s} V={r['vertices']:5d} J={r['joints']:2d} "
             f"T={r['frames']:2d}  joint_err={r['joint_error_pct']:5.2f}% (depth {r['depth_error_pct']:5.2f}%)  "
             f"IoU={r['iou']:.3f} (min {r['iou_min']:.3f})"
-            f"  jitter={r['jitter_ratio']:.2f}  {r['seconds']:5.1f}s  [{r['mask_method']}]")
+            f"  jitter={r['jitter_ratio']:.2f}  loss={r['fit_loss']:.3f}  {r['seconds']:5.1f}s  [{r['mask_method']}]")
 
 
 def main() -> None:
@@ -66,6 +68,9 @@ def main() -> None:
     ap.add_argument("--skip-timing", action="store_true")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
     ap.add_argument("--oracle-depth", action="store_true", help="also fit each clip with its true disparity")
+    ap.add_argument("--true-start", action="store_true",
+                    help="also fit each clip with the true motion among its starts: the error left is the "
+                         "objective's, the rest of the plain fit's is the search's")
     ap.add_argument("--rest-start", action="store_true",
                     help="start the fit from the rest pose only (no turned starts), for comparison")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0],
@@ -79,7 +84,7 @@ def main() -> None:
     cases = ([tube_case()] if keep("tube") else []) + [
         case_from_glb(QUATERNIUS / asset, camera=camera, background=background)
         for asset, camera, background in CASES if keep(asset)]
-    results, with_depth = [], []
+    results, with_depth, from_truth = [], [], []
     for seed in args.seeds:  # the fit is chaotic: one seed's figures move by tenths of a percent on a small change
         seeded = replace(config, optimize=replace(config.optimize, seed=seed))
         for case in cases:
@@ -88,8 +93,12 @@ def main() -> None:
             if args.oracle_depth:
                 with_depth.append({"seed": seed, **run_case(case, config=seeded, oracle_depth=True)})
                 print("  + true depth:", _row(with_depth[-1]), flush=True)
+            if args.true_start:
+                from_truth.append({"seed": seed, **run_case(case, config=seeded, true_start=True)})
+                print("  + true start:", _row(from_truth[-1]), flush=True)
     keys = ("joint_error_pct", "depth_error_pct", "iou", "jitter_ratio", "seconds")
-    for label, rows in (("synthetic", results), ("synthetic + true depth", with_depth)):
+    for label, rows in (("synthetic", results), ("synthetic + true depth", with_depth),
+                        ("synthetic + true start", from_truth)):
         groups = [(f"seed {seed}", [r for r in rows if r["seed"] == seed]) for seed in args.seeds]
         for name, group in groups + ([("all seeds", rows)] if len(args.seeds) > 1 else []):
             if group:
@@ -120,8 +129,9 @@ def main() -> None:
                   f"IoU(video masks)={d['iou_video_masks']:.3f} (min {d['iou_min']:.3f})  "
                   f"track_err={d['track_error_px']:.2f}px@512  {d['seconds']:.1f}s  {d['timings']}", flush=True)
     if args.json:
-        args.json.write_text(json.dumps({"synthetic": results, "synthetic_true_depth": with_depth, "timing": timing,
-                                               "demos": demos}, indent=1))
+        args.json.write_text(json.dumps({"synthetic": results, "synthetic_true_depth": with_depth,
+                                         "synthetic_true_start": from_truth, "timing": timing, "demos": demos},
+                                        indent=1))
 
 
 if __name__ == "__main__":

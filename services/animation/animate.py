@@ -49,7 +49,7 @@ class AnimateConfig:
 def animate(mesh, rig: Rig, video_path, *, camera: str = "auto", fps: float = 10.0, max_seconds: float = 5.0,
             progress: Callable[[float], None] | None = None, should_cancel: Callable[[], bool] | None = None,
             config: AnimateConfig = AnimateConfig(),
-            depth: Callable[..., np.ndarray] | None = None) -> tuple[Motion, dict]:
+            depth: Callable[..., np.ndarray] | None = None, initial: Motion | None = None) -> tuple[Motion, dict]:
     """Fit a motion of ``rig`` to the video.
 
     mesh: anything with ``vertices`` (V, 3) and ``faces`` (F, 3) (a trimesh.Trimesh); rig: a :class:`Rig` with
@@ -59,19 +59,22 @@ def animate(mesh, rig: Rig, video_path, *, camera: str = "auto", fps: float = 10
     when ``should_cancel()`` returns True the call raises :class:`Cancelled` (checked at least once per
     optimiser iteration and per video frame). ``depth``: a monocular depth model, ``depth(frames (T, H, W, 3) uint8,
     on_frame=callback) -> (T, H', W')`` disparity up to a per-frame scale and shift (a
-    :class:`services.animation.depth.DepthModel`), whose output adds the depth term to the fit. Returns (motion at
-    ``fps`` in the mesh's frame, report).
+    :class:`services.animation.depth.DepthModel`), whose output adds the depth term to the fit. ``initial``: a
+    motion of the rig in the mesh's frame, its time 0 at the video's first frame, that the fit also starts from
+    (read at each kept frame's time, its last frame held; a fit to refine, or the truth in the benchmark). Returns
+    (motion at ``fps`` in the mesh's frame, report).
     """
     threads = torch.get_num_threads()
     torch.set_num_threads(config.threads)
     try:
-        return _animate(mesh, rig, video_path, camera, fps, max_seconds, progress, should_cancel, config, depth)
+        return _animate(mesh, rig, video_path, camera, fps, max_seconds, progress, should_cancel, config, depth,
+                        initial)
     finally:
         torch.set_num_threads(threads)
 
 
 def _animate(mesh, rig: Rig, video_path, camera: str, fps: float, max_seconds: float, progress, should_cancel,
-             config: AnimateConfig, depth) -> tuple[Motion, dict]:
+             config: AnimateConfig, depth, initial: Motion | None) -> tuple[Motion, dict]:
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
 
@@ -93,6 +96,8 @@ def _animate(mesh, rig: Rig, video_path, camera: str, fps: float, max_seconds: f
     rig.validate(len(vertices))
     if camera != "auto" and camera not in PRESETS:
         raise ValueError(f"unknown camera {camera!r}; use 'auto' or one of {sorted(PRESETS)}")
+    if initial is not None and initial.rotations.shape[1] != rig.num_joints:
+        raise ValueError(f"the initial motion has {initial.rotations.shape[1]} joints; the rig has {rig.num_joints}")
 
     t0 = time.perf_counter()
     tick(0.0)
@@ -141,8 +146,12 @@ def _animate(mesh, rig: Rig, video_path, camera: str, fps: float, max_seconds: f
     # 2.02-2.33) and the Character (3.60-5.26 to 4.51-5.76) are worse
     face, bary = sample_faces_evenly(V, faces, config.samples, rng)
     samples = SurfacePoints.on_faces(V, faces, weights, face, bary, k)
+    starts = []
+    if initial is not None:
+        at = np.round(clip.source_index / clip.source_fps * initial.fps).astype(int).clip(max=initial.num_frames - 1)
+        starts.append((initial.rotations[at], initial.root_translation[at] * frame_shift.scale))
     quats, root, fit = optimize(joints, rig.parents.tolist(), samples, track_points, obs, config.optimize,
-                                progress=lambda p: tick(15.0 + 0.8 * p), should_cancel=should_cancel)
+                                initial=starts, progress=lambda p: tick(15.0 + 0.8 * p), should_cancel=should_cancel)
     t0 = lap("optimize", t0)
 
     motion = Motion(quats, root / frame_shift.scale, clip.fps, "video")

@@ -166,6 +166,7 @@ class Observations:
 
 def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, track_points: SurfacePoints,
              obs: Observations, config: Config = Config(), *,
+             initial: Sequence[tuple[np.ndarray, np.ndarray]] = (),
              progress: Callable[[float], None] | None = None,
              should_cancel: Callable[[], bool] | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
     """Fit the motion. joints (J, 3) rest positions in the camera's world frame; samples: surface samples for the
@@ -173,8 +174,10 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
     :func:`services.geometry.surface_samples.sample_faces_evenly`): stage s uses the first ``samples``;
     track_points: the N tracked surface points.
 
-    The first stage runs from each of ``config.starts`` (see :func:`_root_starts`) and the rest continue from the
-    one that ended with the lowest loss. Returns (quaternions (T, J, 4) xyzw local, root_translation (T, 3),
+    The first stage runs from each of ``config.starts`` (see :func:`_root_starts`) and from each motion of
+    ``initial`` (quaternions (T, J, 4), root translation (T, 3) in the camera's world frame; frame 0 stays at rest:
+    a fit to refine, or the truth in the benchmark), and the rest continue from the one that ended with the lowest
+    loss. Returns (quaternions (T, J, 4) xyzw local, root_translation (T, 3),
     report). ``progress`` gets 0..100. Raises :class:`Cancelled`.
     """
     torch.manual_seed(config.seed)
@@ -351,13 +354,19 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
         return cost
 
     with torch.no_grad():
-        starts = _root_starts(config.starts or ((),), rest, cam.rotation, lambda quats: score(view, quats),
+        turned = _root_starts(config.starts or ((),), rest, cam.rotation, lambda quats: score(view, quats),
                               _pivots(parents, samples))
+    starts = [(s, torch.zeros(T, 3)) for s in turned]
+    for qi, ti in initial:
+        if np.shape(qi) != (T, J, 4) or np.shape(ti) != (T, 3):
+            raise ValueError(f"an initial motion must be (T, J, 4) and (T, 3) with T={T}, J={J}; got "
+                             f"{np.shape(qi)} and {np.shape(ti)}")
+        starts.append((torch.as_tensor(qi, dtype=torch.float32), torch.as_tensor(ti, dtype=torch.float32)))
     total_iters += (len(starts) - 1) * first.iterations + (config.stitch if len(starts) > 1 else 0)
     runs = []
-    for s in starts:
+    for s, s_tr in starts:
         q = s[1:].clone().requires_grad_(True)
-        tr = torch.zeros(T - 1, 3, requires_grad=True)
+        tr = s_tr[1:].clone().requires_grad_(True)
         curves: dict[str, list[float]] = {}
         runs.append((fit_stage(first, view, q, tr, curves), q, tr, curves))
     chosen = min(range(len(runs)), key=lambda i: runs[i][0])
@@ -384,6 +393,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
                       "iterations": first.iterations, "best_loss": best,
                       "start_losses": [r[0] for r in runs[:len(starts)]],
                       "start": chosen if chosen < len(starts) else "stitched",
+                      "initial_starts": len(initial),  # the last of start_losses
                       "stitched": stitched}]
     for stage, view in zip(config.stages[1:], views[1:]):
         best = fit_stage(stage, view, q, tr, curves)

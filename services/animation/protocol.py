@@ -124,10 +124,11 @@ def true_disparity(case: Case, size: int = 512) -> np.ndarray:
 
 
 def run_case(case: Case, *, size: int = 512, config: AnimateConfig = AnimateConfig(), workdir=None,
-             oracle_depth: bool = False) -> dict:
+             oracle_depth: bool = False, true_start: bool = False) -> dict:
     """Render, write an MP4, recover and measure. Returns the figures and the animate report's summary.
     ``oracle_depth``: give the fit the true disparity as its depth model's output (an upper bound for the depth
-    term)."""
+    term). ``true_start``: the fit also starts from the true motion (what is left of the error is the
+    objective's, not the search's)."""
     frames = render_case(case, size)
     depth = None
     if oracle_depth:
@@ -142,7 +143,8 @@ def run_case(case: Case, *, size: int = 512, config: AnimateConfig = AnimateConf
         write_video(video, frames, case.motion.fps)
         t0 = time.perf_counter()
         motion, report = animate(case.mesh, case.rig, video, camera=case.camera, fps=case.fps,
-                                 max_seconds=case.motion.num_frames / case.motion.fps, config=config, depth=depth)
+                                 max_seconds=case.motion.num_frames / case.motion.fps, config=config, depth=depth,
+                                 initial=case.motion if true_start else None)
         seconds = time.perf_counter() - t0
     at = np.round(motion.times * case.motion.fps).astype(int)
     at = at[at < case.motion.num_frames]
@@ -164,6 +166,8 @@ def run_case(case: Case, *, size: int = 512, config: AnimateConfig = AnimateConf
         "iou_min": float(per_frame.min()), "jitter_ratio": jitter_ratio(rec, gt, 1e-3 * diagonal), "seconds": seconds,
         "iou_video_masks": report["iou_mean"], "track_error_px": report["track_error_mean_px"],
         "mask_method": report["evidence"]["mask_method"], "timings": report["timings"],
+        "fit_loss": report["optimizer"]["stages"][-1]["best_loss"],
+        "fit_start": report["optimizer"]["stages"][0]["start"],
         "loss_curves": report["loss_curves"],
     }
 

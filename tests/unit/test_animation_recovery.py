@@ -18,6 +18,7 @@ from services.animation.optimize import Config, Stage, Weights
 from services.animation.protocol import Case, evaluate_folder, render_case, run_case, tube_case
 from services.animation.api import animate as service_animate
 from services.animation.video import read_clip, write_video
+from services.rig.motion import Motion
 
 SMALL = AnimateConfig(work_side=256, samples=1600, optimize=Config(stages=(Stage(64, 800, 60, 3e-2),
                                                                            Stage(128, 1600, 40, 1e-2))))
@@ -54,6 +55,22 @@ def test_turned_starts_recover_a_turn_out_of_the_image_plane():
         errors[len(starts)] = run_case(case, size=256, config=config)["joint_error_pct"]
     assert errors[1] > 15.0  # measured 27.4 % of the bbox diagonal from the rest pose alone
     assert errors[3] < 6.0  # and 4.6 % with the turned starts
+
+
+def test_a_fit_given_the_true_motion_as_a_start_keeps_it(tmp_path):
+    """The same turn with the rest pose as the only turned start: given the truth among its starts (what the
+    benchmark's --true-start does), the fit picks it and stays near it; a motion of the wrong shape is refused."""
+    V, F, rig = synthetic.tube()
+    motion = synthetic.wave_motion(rig, 60, 30.0, bend=0.3, out_of_plane=0.1, root_turn=1.4)
+    case = Case("turn", trimesh.Trimesh(V, F, process=False), rig, motion, "front", "white", "raster")
+    config = replace(SMALL, optimize=replace(SMALL.optimize, starts=((),)))
+    r = run_case(case, size=256, config=config, true_start=True)
+    assert r["fit_start"] == 1  # the true motion, after the rest pose
+    assert r["joint_error_pct"] < 6.0  # measured 2.6 %, against 29.6 % from the rest pose alone
+    write_video(tmp_path / "clip.mp4", render_case(case, 256), motion.fps)
+    wrong = Motion(motion.rotations[:, :2], motion.root_translation, motion.fps)
+    with pytest.raises(ValueError, match="the initial motion has 2 joints"):
+        animate(case.mesh, case.rig, tmp_path / "clip.mp4", camera="front", config=config, initial=wrong)
 
 
 def test_a_stage_whose_lr_blows_up_still_fits_after_its_resets():
