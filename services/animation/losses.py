@@ -16,12 +16,19 @@ def charbonnier(residual: torch.Tensor, eps: float) -> torch.Tensor:
     return (residual.pow(2).sum(-1) + eps * eps).sqrt() - eps
 
 
+def cauchy(residual: torch.Tensor, scale: float) -> torch.Tensor:
+    """residual (..., 2) -> (...,) scale * log(1 + |r|^2 / scale^2): quadratic below ``scale`` pixels, and a pull
+    (gradient) that falls off as 2 scale / |r| above it, so a residual far out moves the fit little."""
+    return scale * torch.log1p(residual.pow(2).sum(-1) / (scale * scale))
+
+
 def track_term(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, weight: torch.Tensor | None = None,
-               eps: float = 1.0, *, per_frame: bool = False) -> torch.Tensor:
+               eps: float = 1.0, *, robust: float | None = None, per_frame: bool = False) -> torch.Tensor:
     """pred, target (T, N, 2) pixels; valid (T, N) bool; weight (N,) or None -> () weighted mean Charbonnier
-    distance over the valid entries; ``per_frame``: (T,) each frame's share times T, whose mean is that value."""
+    distance over the valid entries (with ``robust``, the :func:`cauchy` penalty at that scale instead);
+    ``per_frame``: (T,) each frame's share times T, whose mean is that value."""
     w = valid.to(pred.dtype) if weight is None else valid.to(pred.dtype) * weight
-    cost = charbonnier(pred - target, eps) * w
+    cost = (charbonnier(pred - target, eps) if robust is None else cauchy(pred - target, robust)) * w
     if per_frame:
         return cost.sum(dim=1) * (pred.shape[0] / w.sum().clamp_min(1e-6))
     return cost.sum() / w.sum().clamp_min(1e-6)

@@ -3,10 +3,11 @@
 Unknowns are frames 1..T-1 (frame 0 is the rest pose): local quaternions (T-1, J, 4) for every joint (the root's is
 the root rotation, about the root joint) and the root translation (T-1, 3). Every iteration poses all frames at
 once (FK from :mod:`services.rig.kinematics`, top-k skinning of surface samples from :mod:`.deform`), projects them
-and sums: point tracks (vertices and joint anchors), the two-way silhouette chamfer, the colour of the video under
-the samples the current estimate shows against the samples' own colour in the first frame (in chromaticity, which
-shading changes little: a point-sampled stand-in for the paper's RGB term, and the one cue inside the silhouette
-once the point tracks are lost, which on flat-coloured assets is within a few frames), optionally optical flow at
+and sums: point tracks (vertices and joint anchors, under a Cauchy penalty so that drifted ones pull little), the
+two-way silhouette chamfer, the colour of the video under the samples the current estimate shows against the
+samples' own colour in the first frame (in chromaticity, which shading changes little: a point-sampled stand-in for
+the paper's RGB term, and the one cue inside the silhouette once the point tracks are lost, which on flat-coloured
+assets is within a few frames), optionally optical flow at
 the points the current estimate shows (off by default: it did not help on the benchmark), where the user gives a
 monocular depth model the agreement of the visible samples' disparity with it, and the paper's temporal priors.
 The schedule follows the paper (AdamW, linear warm-up then linear decay, gradient clipping at 1, best-state reset)
@@ -118,6 +119,14 @@ class Config:
     # Tuna 0.70 / 0.63 / 0.65 to 0.56 / 0.64 / 0.56, Character 4.51 / 4.53 / 5.76 to 4.40 / 4.34 / 5.23), IoU 0.967
     reset_lr_decay: float = 0.5
     translation_lr_scale: float = 1.0
+    # the point tracks' Cauchy scale in reference pixels (None: Charbonnier, linear far out). On flat-shaded
+    # low-poly textures LK drifts, and at the true motion the track term was 0.45 against 0.17 for a wrong fit
+    # (Enemy_Flying) and 1.13 against 0.64 (Character): drifted tracks held the fit. 9-clip bench, seeds 0 / 1 / 2 on
+    # one machine, against Charbonnier: 1.81 / 1.90 / 1.88 to 1.73 / 1.73 / 1.78 % joint error (Character 4.16 / 5.11 /
+    # 5.02 to 3.65 / 3.50 / 4.09, Fox 2.79 / 2.67 / 2.70 to 2.63 / 2.58 / 2.60; Tuna 0.55 / 0.46 / 0.54 to 0.49 /
+    # 0.64 / 0.66, Enemy_Flying 4.19 / 4.11 / 4.09 to 4.24 / 4.23 / 4.17), IoU 0.968-0.969 either way; scale 2 (seed
+    # 0 / 1 / 2): 1.73 / 1.79 / 1.91, 1: 1.85, 5: 1.78 (seed 0)
+    track_scale: float | None = 3.0
     coverage_refresh: int = 4  # iterations between re-assignments of uncovered mask-edge pixels to samples
     depth_tolerance: float = 0.1  # depth slack of the flow term's visibility test (longest side of the mesh: 1)
     # the depth term's: with 0.1 the far side of thin bodies seen side-on counted as seen (the Fox's correlation with
@@ -206,7 +215,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
     def image_terms(view: _View, uv_s, uv_t, pairs, per_frame: bool = False) -> dict[str, torch.Tensor]:
         """uv_s (T, N, 2) the samples at the view's resolution, uv_t (T, M, 2) the tracked points in reference
         pixels -> the track and silhouette terms, () or (T,) with ``per_frame``."""
-        return {"track": losses.track_term(uv_t, tracks, valid, tw, per_frame=per_frame),
+        return {"track": losses.track_term(uv_t, tracks, valid, tw, robust=config.track_scale, per_frame=per_frame),
                 "outside": outside_term(uv_s, view.target, view.density, per_frame=per_frame) * view.sil_scale,
                 "coverage": coverage_term(uv_s, pairs, view.radius, per_frame=per_frame) * view.sil_scale}
 

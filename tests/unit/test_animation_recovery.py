@@ -65,8 +65,8 @@ def test_a_fit_given_the_true_motion_as_a_start_keeps_it(tmp_path):
     case = Case("turn", trimesh.Trimesh(V, F, process=False), rig, motion, "front", "white", "raster")
     config = replace(SMALL, optimize=replace(SMALL.optimize, starts=((),)))
     r = run_case(case, size=256, config=config, true_start=True)
-    assert r["fit_start"] == 1  # the true motion, after the rest pose
-    assert r["joint_error_pct"] < 6.0  # measured 2.6 %, against 29.6 % from the rest pose alone
+    assert r["fit_start"] != 0  # the true motion (start 1) or a stitch from it, not the rest pose's fit
+    assert r["joint_error_pct"] < 6.0  # measured 2.9 %, against 28.2 % from the rest pose alone
     write_video(tmp_path / "clip.mp4", render_case(case, 256), motion.fps)
     wrong = Motion(motion.rotations[:, :2], motion.root_translation, motion.fps)
     with pytest.raises(ValueError, match="the initial motion has 2 joints"):
@@ -75,9 +75,10 @@ def test_a_fit_given_the_true_motion_as_a_start_keeps_it(tmp_path):
 
 def test_a_stage_whose_lr_blows_up_still_fits_after_its_resets():
     """At 30x the first stage's lr the steps blow the loss up and the best-state reset fires; each reset lowers the
-    lr, so the stage still fits the tube (kept at one lr, the stage ended far off)."""
+    lr, so the stage still fits the tube (kept at one lr, the stage ended far off). With Charbonnier tracks: under
+    the Cauchy penalty the loss does not blow up at this lr (15.2 % either way), so no reset fires."""
     config = AnimateConfig(work_side=256, samples=800, optimize=Config(
-        stages=(Stage(64, 800, 100, 1.0),), starts=((),), stitch=0))
+        stages=(Stage(64, 800, 100, 1.0),), starts=((),), stitch=0, track_scale=None))
     r = run_case(tube_case(seconds=1.0), size=256, config=config)
     assert r["iou"] > 0.8  # measured 0.89; 0.50 with reset_lr_decay=1
     assert r["joint_error_pct"] < 13.0  # measured 9.7 %; 64 % with reset_lr_decay=1
