@@ -74,7 +74,7 @@ def test_render_job_gives_the_eight_first_frame_images(service):
     assert len(pngs) == 8 and {o["name"] for o in pngs} >= {"render_front.png", "render_back_left.png"}
     image = Image.open(BytesIO(service.client.get(pngs[0]["url"]).content))
     assert image.size == (128, 96)
-    assert len(set(image.convert("L").getdata())) > 10  # the mesh is drawn, not a blank frame
+    assert len(image.convert("L").getcolors(256)) > 10  # the mesh is drawn, not a blank frame
 
 
 def test_pipeline_rigs_then_animates_from_the_video(service):

@@ -110,7 +110,7 @@ def test_a_track_far_off_pulls_the_fit_less_than_one_near_it():
     r = torch.tensor([[0.1, 0.0], [2.0, 0.0], [20.0, 0.0]], requires_grad=True)
     losses.cauchy(r, 2.0).sum().backward()
     pull = r.grad[:, 0]
-    assert abs(float(losses.cauchy(r[:1], 2.0)) - 0.1 ** 2 / 2.0) < 1e-4
+    assert abs(float(losses.cauchy(r[:1].detach(), 2.0)) - 0.1 ** 2 / 2.0) < 1e-4
     assert float(pull[2]) < float(pull[1]) and abs(float(pull[2]) - 0.198) < 1e-3
     tracks, valid = torch.zeros(1, 3, 2), torch.ones(1, 3, dtype=torch.bool)
     assert float(losses.track_term(r[None].detach(), tracks, valid, robust=2.0)) < float(
