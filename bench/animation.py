@@ -84,21 +84,21 @@ def main() -> None:
     cases = ([tube_case()] if keep("tube") else []) + [
         case_from_glb(QUATERNIUS / asset, camera=camera, background=background)
         for asset, camera, background in CASES if keep(asset)]
-    results, with_depth, from_truth = [], [], []
+    # the fits each clip also gets, when asked for: what run_case is given for them
+    variants = {"true depth": ({"oracle_depth": True}, args.oracle_depth),
+                "true start": ({"true_start": True}, args.true_start)}
+    results, extra = [], {name: [] for name in variants}
     for seed in args.seeds:  # the fit is chaotic: one seed's figures move by tenths of a percent on a small change
         seeded = replace(config, optimize=replace(config.optimize, seed=seed))
         for case in cases:
             results.append({"seed": seed, **run_case(case, config=seeded)})
             print(f"seed {seed}", _row(results[-1]), flush=True)
-            if args.oracle_depth:
-                with_depth.append({"seed": seed, **run_case(case, config=seeded, oracle_depth=True)})
-                print("  + true depth:", _row(with_depth[-1]), flush=True)
-            if args.true_start:
-                from_truth.append({"seed": seed, **run_case(case, config=seeded, true_start=True)})
-                print("  + true start:", _row(from_truth[-1]), flush=True)
+            for name, (kwargs, asked) in variants.items():
+                if asked:
+                    extra[name].append({"seed": seed, **run_case(case, config=seeded, **kwargs)})
+                    print(f"  + {name}:", _row(extra[name][-1]), flush=True)
     keys = ("joint_error_pct", "depth_error_pct", "iou", "jitter_ratio", "seconds")
-    for label, rows in (("synthetic", results), ("synthetic + true depth", with_depth),
-                        ("synthetic + true start", from_truth)):
+    for label, rows in [("synthetic", results)] + [(f"synthetic + {name}", rows) for name, rows in extra.items()]:
         groups = [(f"seed {seed}", [r for r in rows if r["seed"] == seed]) for seed in args.seeds]
         for name, group in groups + ([("all seeds", rows)] if len(args.seeds) > 1 else []):
             if group:
@@ -129,9 +129,9 @@ def main() -> None:
                   f"IoU(video masks)={d['iou_video_masks']:.3f} (min {d['iou_min']:.3f})  "
                   f"track_err={d['track_error_px']:.2f}px@512  {d['seconds']:.1f}s  {d['timings']}", flush=True)
     if args.json:
-        args.json.write_text(json.dumps({"synthetic": results, "synthetic_true_depth": with_depth,
-                                         "synthetic_true_start": from_truth, "timing": timing, "demos": demos},
-                                        indent=1))
+        args.json.write_text(json.dumps({"synthetic": results, "synthetic_true_depth": extra["true depth"],
+                                         "synthetic_true_start": extra["true start"], "timing": timing,
+                                         "demos": demos}, indent=1))
 
 
 if __name__ == "__main__":
