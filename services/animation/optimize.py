@@ -7,9 +7,9 @@ and sums: point tracks (vertices and joint anchors, under a Cauchy penalty so th
 two-way silhouette chamfer, the colour of the video under the samples the current estimate shows against the
 samples' own colour in the first frame (in chromaticity, which shading changes little: a point-sampled stand-in for
 the paper's RGB term, and the one cue inside the silhouette once the point tracks are lost, which on flat-coloured
-assets is within a few frames), optionally optical flow at
-the points the current estimate shows (off by default: it did not help on the benchmark), where the user gives a
-monocular depth model the agreement of the visible samples' disparity with it, and the paper's temporal priors.
+assets is within a few frames), optionally optical flow at the points the current estimate shows (off by default:
+it did not help on the benchmark), where the user gives a monocular depth model the agreement of the visible
+samples' disparity with it, and the paper's temporal priors.
 The schedule follows the paper (AdamW, linear warm-up then linear decay, gradient clipping at 1, best-state reset)
 and adds coarse-to-fine stages: few samples on small masks first, then more on larger ones.
 A turn out of the image plane changes the silhouette only to second order at the rest pose, so a fit started
@@ -186,8 +186,8 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
     The first stage runs from each of ``config.starts`` (see :func:`_root_starts`) and from each motion of
     ``initial`` (quaternions (T, J, 4), root translation (T, 3) in the camera's world frame; frame 0 stays at rest:
     a fit to refine, or the truth in the benchmark), and the rest continue from the one that ended with the lowest
-    loss. Returns (quaternions (T, J, 4) xyzw local, root_translation (T, 3),
-    report). ``progress`` gets 0..100. Raises :class:`Cancelled`.
+    loss. Returns (quaternions (T, J, 4) xyzw local, root_translation (T, 3), report). ``progress`` gets 0..100.
+    Raises :class:`Cancelled`.
     """
     torch.manual_seed(config.seed)
     T, J = obs.tracks.shape[0], len(parents)
