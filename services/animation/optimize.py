@@ -99,9 +99,13 @@ class Config:
     # frames, where the motion is small and its direction out of the image plane unseen, no longer hold the later
     # ones (x0.1 only in the first stage: 3.22 %; x0.3 in all: 3.17 %). Iterations 60/100/100 instead of 80/60/60
     # (the first stage runs once per start): 2.79 to 2.66 %, IoU 0.959 to 0.961 (80/100/100: 2.64 %; 80/60/120: 2.66 %;
-    # 80/140/140: worse, the tube 0.50 to 0.71 and the Shark 1.34 to 1.57)
+    # 80/140/140: worse, the tube 0.50 to 0.71 and the Shark 1.34 to 1.57). Priors x0.1 in the last stage instead of
+    # x0.3 (the true motion's parent-child coherence cost outweighed its better silhouette and colour there): seeds
+    # 0 / 1 / 2, 1.73 / 1.73 / 1.78 to 1.71 / 1.71 / 1.75 % joint error (Character 3.65 to 3.54 with seed 0, Tuna
+    # 0.49 to 0.41, Koi 0.55 to 0.47; Shark 0.79 to 0.85), jitter 1.19 to 1.21 (seed 0); x0.03: 1.70 % with seed 0
+    # but the tube's jitter 1.20 to 1.51; x0.1 in the middle stage as well: 1.71 %
     stages: tuple[Stage, ...] = (Stage(64, 1200, 60, 3e-2, priors=0.1), Stage(128, 2400, 100, 1e-2, priors=0.3),
-                                 Stage(256, 4800, 100, 5e-3, priors=0.3))
+                                 Stage(256, 4800, 100, 5e-3, priors=0.1))
     weights: Weights = field(default_factory=Weights)
     # the same AdamW first steps: warmed up over 20 steps instead of 10, 9-clip bench, seeds 0 / 1 / 2: 1.89 / 1.88 /
     # 1.90 to 1.81 / 1.90 / 1.88 % joint error (Enemy_Flying 4.44 / 4.44 / 4.17 to 4.19 / 4.11 / 4.09, Tuna 0.56 /
