@@ -103,9 +103,12 @@ class Config:
     # x0.3 (the true motion's parent-child coherence cost outweighed its better silhouette and colour there): seeds
     # 0 / 1 / 2, 1.73 / 1.73 / 1.78 to 1.71 / 1.71 / 1.75 % joint error (Character 3.65 to 3.54 with seed 0, Tuna
     # 0.49 to 0.41, Koi 0.55 to 0.47; Shark 0.79 to 0.85), jitter 1.19 to 1.21 (seed 0); x0.03: 1.70 % with seed 0
-    # but the tube's jitter 1.20 to 1.51; x0.1 in the middle stage as well: 1.71 %
+    # but the tube's jitter 1.20 to 1.51; x0.1 in the middle stage as well: 1.71 %. With those priors, 200 iterations
+    # in the last stage instead of 100: seeds 0 / 1 / 2, 1.71 / 1.71 / 1.75 to 1.64 / 1.64 / 1.67 % (Character 3.54 /
+    # 3.42 / 3.95 to 3.14 / 3.00 / 3.47, Horse 1.93 / 2.05 / 1.95 to 1.69 / 1.76 / 1.73; Fox 2.66 / 2.60 / 2.62 to 2.74
+    # / 2.66 / 2.68) for a median 22 to 29 s a clip; 140: 1.68 / 1.68 / 1.72 %; 300: 1.62 % (seed 0) for 35 s
     stages: tuple[Stage, ...] = (Stage(64, 1200, 60, 3e-2, priors=0.1), Stage(128, 2400, 100, 1e-2, priors=0.3),
-                                 Stage(256, 4800, 100, 5e-3, priors=0.1))
+                                 Stage(256, 4800, 200, 5e-3, priors=0.1))
     weights: Weights = field(default_factory=Weights)
     # the same AdamW first steps: warmed up over 20 steps instead of 10, 9-clip bench, seeds 0 / 1 / 2: 1.89 / 1.88 /
     # 1.90 to 1.81 / 1.90 / 1.88 % joint error (Enemy_Flying 4.44 / 4.44 / 4.17 to 4.19 / 4.11 / 4.09, Tuna 0.56 /
