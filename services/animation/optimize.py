@@ -409,7 +409,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
                       "iterations": first.iterations, "best_loss": best,
                       "start_losses": [r[0] for r in runs[:len(starts)]],
                       "start": chosen if chosen < len(starts) else "stitched",
-                      "initial_starts": len(initial),  # the last of start_losses
+                      "initial_starts": len(initial),  # how many of start_losses, at its end, are theirs
                       "stitched": stitched}]
     for stage, view in zip(config.stages[1:], views[1:]):
         best = fit_stage(stage, view, q, tr, curves)
