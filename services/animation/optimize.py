@@ -19,6 +19,12 @@ body: :func:`_pivots`). Each start's fit can be right on some frames and wrong o
 so the first stage then runs once more from a start stitched from them frame by frame (:func:`_viterbi` over each
 frame's image terms, colour included, at the last stage's resolution, and the priors between consecutive frames),
 and the fit goes on from whichever of these ended the stage lowest.
+A bone seen in one view shows the same image pointing towards the camera or away from it (its child on the same
+ray at the same distance from the joint), and a fit that took the wrong side early keeps it: the benchmark's
+Enemy_Flying held its left forearm behind the body for the whole clip, its hand 18 % of the diagonal off. So the
+first stage's result is then tried with each of the few bones whose other side lies furthest turned to that side
+at every frame (:func:`_mirror_candidates`, :func:`_mirrored`), the stage rerun from there, and the turn kept where
+both the stage's loss and the last stage's terms prefer it.
 
 Image-space terms are in pixels of a ``reference`` resolution (256 on the long side), whatever resolution each
 term is computed at, so fixed weights replace the paper's calibration at iteration 0 (which divides by the RGB
@@ -159,6 +165,18 @@ class Config:
     # the root's turned with the feet turned back, which the coarse masks could not tell apart; Enemy_Flying 4.40
     # to 4.45) and 2.27 to 2.24 % with seed 1; at the middle stage's masks 1.87 and 2.24 %
     stitch: int = 60
+    # after the first stage, how many bones to try turned to their other side (see _mirror_candidates), and how
+    # far (longest side of the mesh: 1, mean over frames) that must move a bone's children for it to be tried.
+    # 9-clip bench, seeds 0 / 1 / 2 on one machine, against none: 1.64 / 1.64 / 1.67 to 1.49 / 1.55 / 1.59 %
+    # joint error (Enemy_Flying 4.20 / 4.24 / 4.15 to 2.91 / 2.88 / 2.82: its left forearm; Horse 1.69 / 1.76 /
+    # 1.73 to 1.69 / 2.24 / 2.15 and Fox 2.74 / 2.66 / 2.68 to 2.74 / 2.77 / 2.85: a back leg turned that the
+    # last stage's fit would not have; Character unchanged: its fists go wrong on a few frames each, not all), IoU
+    # 0.971, for a median 1.2x the time (33.0 to 39.7 s a clip, seed 2 side by side). Kept on the first stage's
+    # loss alone (no check at the last stage's masks): Horse 2.32 with seed 0; the turned starts' pivots tried as
+    # well: the Fox's Body, 3.33. Tried instead after the last stage (60 iterations at its lr) or after the middle
+    # one (60 at the first's lr), no turn won, the Enemy_Flying's forearm included
+    flips: int = 4
+    flip_least: float = 0.005
     seed: int = 0
 
 
@@ -378,7 +396,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
             raise ValueError(f"an initial motion must be (T, J, 4) and (T, 3) with T={T}, J={J}; got "
                              f"{np.shape(qi)} and {np.shape(ti)}")
         starts.append((torch.as_tensor(qi, dtype=torch.float32), torch.as_tensor(ti, dtype=torch.float32)))
-    total_iters += (len(starts) - 1) * first.iterations + (config.stitch if len(starts) > 1 else 0)
+    total_iters += (len(starts) - 1 + config.flips) * first.iterations + (config.stitch if len(starts) > 1 else 0)
     runs = []
     for s, s_tr in starts:
         q = s[1:].clone().requires_grad_(True)
@@ -405,12 +423,40 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
         else:
             done += config.stitch
     best, q, tr, curves = runs[chosen]
+
+    def settled(q: torch.Tensor, tr: torch.Tensor) -> float:
+        """The last stage's image terms (colour included) and priors of leaves q (T-1, J, 4), tr (T-1, 3), as
+        they are: the first stage's small masks can prefer a turn that the large ones do not."""
+        qf, tf = full(q, tr)
+        return float(score(views[-1], qf, tf, colour=use_colour).mean()
+                     + config.stages[-1].priors * prior_cost(prior_terms(qf, tf)))
+
+    flipped = []
+    with torch.no_grad():
+        candidates = _mirror_candidates(jt, parents, *full(q, tr), cam.centre, config.flips, config.flip_least,
+                                        skip=_pivots(parents, samples))
+    for joint in candidates:
+        with torch.no_grad():
+            turned = _mirrored(jt, parents, *full(q, tr), joint, cam.centre)
+        q2 = turned[1:].clone().requires_grad_(True)
+        tr2 = tr.detach().clone().requires_grad_(True)
+        curves2: dict[str, list[float]] = {}
+        loss = fit_stage(first, view, q2, tr2, curves2)
+        entry = {"joint": joint, "best_loss": loss, "loss_before": best, "kept": False}
+        if loss < best:
+            with torch.no_grad():
+                entry.update(settled=settled(q2, tr2), settled_before=settled(q, tr))
+            entry["kept"] = entry["settled"] < entry["settled_before"]
+        flipped.append(entry)
+        if entry["kept"]:
+            best, q, tr, curves = loss, q2, tr2, curves2
+    done += (config.flips - len(candidates)) * first.iterations
     stages_report = [{"mask_side": first.mask_side, "samples": view.samples.count,
                       "iterations": first.iterations, "best_loss": best,
                       "start_losses": [r[0] for r in runs[:len(starts)]],
                       "start": chosen if chosen < len(starts) else "stitched",
                       "initial_starts": len(initial),  # how many of start_losses, at its end, are theirs
-                      "stitched": stitched}]
+                      "stitched": stitched, "flipped": flipped}]
     for stage, view in zip(config.stages[1:], views[1:]):
         best = fit_stage(stage, view, q, tr, curves)
         stages_report.append({"mask_side": stage.mask_side, "samples": view.samples.count,
@@ -541,6 +587,55 @@ def _root_starts(angle_sets: tuple[tuple[float, ...], ...], rest: torch.Tensor, 
         if not any(torch.equal(out, other) for other in starts):
             starts.append(out)
     return starts
+
+
+def _global_quats(parents: list[int], quats: torch.Tensor) -> torch.Tensor:
+    """quats (T, J, 4) xyzw local -> (T, J, 4) each joint's rotation in the world."""
+    out = [quats[:, 0]]
+    for j in range(1, len(parents)):
+        out.append(losses.quat_mul(out[parents[j]], quats[:, j]))
+    return torch.stack(out, 1)
+
+
+def _mirrored(jt: torch.Tensor, parents: list[int], quats: torch.Tensor, translation: torch.Tensor, joint: int,
+              centre: np.ndarray) -> torch.Tensor:
+    """quats (T, J, 4) xyzw local, translation (T, 3), ``joint`` a non-root joint with children, centre (3,) the
+    camera centre -> (T, J, 4): ``joint``'s local rotation turned at every frame so that its children's mean lands
+    on the other point of its camera ray at the same distance from the joint (a bone's depth ambiguity in one
+    view: the point mirrored along its ray about the joint)."""
+    _, _, X = joint_transforms(jt, parents, quats, translation)
+    kids = [c for c, p in enumerate(parents) if p == joint]
+    child, at = X[:, kids].mean(1), X[:, joint]
+    ray = child - torch.as_tensor(centre, dtype=child.dtype)
+    ray = ray / ray.norm(dim=-1, keepdim=True)
+    d = child - at
+    d2 = d - 2.0 * (d * ray).sum(-1, keepdim=True) * ray
+    a, b = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-9), d2 / d2.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+    Q = torch.cat([torch.linalg.cross(a, b), 1.0 + (a * b).sum(-1, keepdim=True)], -1)
+    ok = Q[:, 3:] > 1e-6  # a bone along its ray: the turn's axis is undefined, and it is left as it is
+    Q = torch.where(ok, Q / Q.norm(dim=-1, keepdim=True), torch.tensor([0.0, 0.0, 0.0, 1.0]))
+    Gp = _global_quats(parents, quats)[:, parents[joint]]
+    out = quats.clone()
+    out[:, joint] = losses.quat_mul(losses.quat_conj(Gp), losses.quat_mul(Q, losses.quat_mul(Gp, quats[:, joint])))
+    return out
+
+
+def _mirror_candidates(jt: torch.Tensor, parents: list[int], quats: torch.Tensor, translation: torch.Tensor,
+                       centre: np.ndarray, count: int, least: float, skip: Sequence[int] = ()) -> list[int]:
+    """quats (T, J, 4) xyzw local, translation (T, 3), centre (3,) the camera centre -> the ``count`` joints
+    whose :func:`_mirrored` moves their children furthest (mean over frames), of those it moves by at least
+    ``least``; the joints in ``skip`` (the turned starts' pivots, whose other side those starts try) are not
+    tried."""
+    _, _, X = joint_transforms(jt, parents, quats, translation)
+    moved = {}
+    for j in range(1, len(parents)):
+        if j in parents and j not in skip:
+            kids = [c for c, p in enumerate(parents) if p == j]
+            _, _, Xm = joint_transforms(jt, parents, _mirrored(jt, parents, quats, translation, j, centre),
+                                        translation)
+            moved[j] = float((Xm[:, kids] - X[:, kids]).norm(dim=-1).mean())
+    ranked = sorted((j for j in moved if moved[j] >= least), key=lambda j: -moved[j])
+    return ranked[:count]
 
 
 def _viterbi(unary: torch.Tensor, pair: torch.Tensor) -> torch.Tensor:

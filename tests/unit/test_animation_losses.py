@@ -9,8 +9,8 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from services.animation import losses
-from services.animation.deform import SurfacePoints
-from services.animation.optimize import _pivots, _root_starts, _viterbi
+from services.animation.deform import SurfacePoints, joint_transforms
+from services.animation.optimize import _mirror_candidates, _mirrored, _pivots, _root_starts, _viterbi
 from services.animation.silhouette import (MaskTarget, coverage_pairs, coverage_term, outside_term, sample_at,
                                            sample_density)
 
@@ -193,3 +193,46 @@ def test_colour_term_ignores_shading_and_pulls_samples_onto_their_colour():
     assert float(cost().detach()) < 0.2 * start
     assert float(uv.detach()[0, :, 0].max()) < 15.5
     assert float(cost(~shown).detach()) == 0.0  # samples the estimate does not show cost nothing
+
+
+def _arm(elbow_turn: float) -> tuple[torch.Tensor, list[int], torch.Tensor]:
+    """A root, a shoulder, an elbow and a hand along the world's x (the image plane of a camera on the z axis),
+    and two frames: the rest pose, and the forearm turned by ``elbow_turn`` degrees about y (out of that plane).
+    Returns (joints (4, 3), parents, quaternions (2, 4, 4))."""
+    joints = torch.tensor([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.4, 0.0, 0.0], [0.7, 0.0, 0.0]])
+    quats = torch.zeros(2, 4, 4)
+    quats[..., 3] = 1.0
+    quats[1, 2] = torch.as_tensor(Rotation.from_rotvec([0.0, math.radians(elbow_turn), 0.0]).as_quat())
+    return joints, [-1, 0, 1, 2], quats
+
+
+def test_a_mirrored_bone_shows_the_camera_the_same_image_from_its_other_side():
+    joints, parents, quats = _arm(40.0)
+    centre = np.array([0.2, 0.1, 3.0])
+    still = torch.zeros(2, 3)
+    _, _, before = joint_transforms(joints, parents, quats, still)
+    turned = _mirrored(joints, parents, quats, still, 2, centre)
+    _, _, after = joint_transforms(joints, parents, turned, still)
+    assert torch.allclose(after[:, :3], before[:, :3], atol=1e-6)  # the elbow and what holds it stay
+    hand, moved = before[1, 3], after[1, 3]
+    c = torch.as_tensor(centre, dtype=torch.float32)
+    ray, ray_after = (hand - c) / (hand - c).norm(), (moved - c) / (moved - c).norm()
+    assert torch.allclose(ray, ray_after, atol=1e-5)  # the same pixel ...
+    assert abs(float((moved - before[1, 2]).norm() - (hand - before[1, 2]).norm())) < 1e-5  # ... the same bone
+    assert float((moved - hand).norm()) > 0.2  # ... on the other side: towards the camera, not away from it
+    assert float((moved - c).norm()) < float((hand - c).norm())
+    # mirrored twice is where it started
+    back = _mirrored(joints, parents, turned, still, 2, centre)
+    assert torch.allclose(joint_transforms(joints, parents, back, still)[2], before, atol=1e-5)
+
+
+def test_the_bones_tried_on_their_other_side_are_those_out_of_the_image_plane():
+    joints, parents, quats = _arm(40.0)
+    centre = np.array([0.4, 0.0, 3.0])  # above the elbow: the upper arm is square to the elbow's ray
+    still = torch.zeros(2, 3)
+    # the forearm's other side is 0.42 away at frame 1 (0.06 at rest, in perspective); the upper arm has none
+    assert _mirror_candidates(joints, parents, quats, still, centre, count=3, least=0.1) == [2]
+    assert _mirror_candidates(joints, parents, quats, still, centre, count=3, least=0.1, skip=[2]) == []
+    assert _mirror_candidates(joints, parents, quats, still, centre, count=3, least=0.3) == []
+    # a forearm that stays in the image plane is not worth a try
+    assert _mirror_candidates(joints, parents, _arm(0.0)[2], still, centre, count=3, least=0.1) == []

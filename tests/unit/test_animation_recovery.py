@@ -57,6 +57,21 @@ def test_turned_starts_recover_a_turn_out_of_the_image_plane():
     assert errors[3] < 6.0  # and 4.6 % with the turned starts
 
 
+def test_a_bone_bent_towards_the_camera_is_found_on_that_side():
+    """The tube's bones bending out of the image plane of a front camera, the root still: from the rest pose the
+    fit bends one of them away from the camera, which shows the same silhouette; trying each bone on its other
+    side after the first stage finds the side the video shows."""
+    V, F, rig = synthetic.tube()
+    motion = synthetic.wave_motion(rig, 60, 30.0, bend=0.1, out_of_plane=0.6, root_turn=0.0, root_shift=0.0, seed=2)
+    case = Case("bend", trimesh.Trimesh(V, F, process=False), rig, motion, "front", "white", "raster")
+    errors = {}
+    for flips in (0, Config().flips):
+        config = replace(SMALL, optimize=replace(SMALL.optimize, flips=flips))
+        errors[flips] = run_case(case, size=256, config=config)["joint_error_pct"]
+    assert errors[0] > 5.0  # measured 9.2 % of the bbox diagonal without the turns
+    assert errors[Config().flips] < 3.0  # and 1.3 % with them
+
+
 def test_a_fit_given_the_true_motion_as_a_start_keeps_it(tmp_path):
     """The same turn with the rest pose as the only turned start: given the truth among its starts (what the
     benchmark's --true-start does), the fit picks it and stays near it; a motion of the wrong shape is refused."""
