@@ -174,9 +174,12 @@ class Config:
     # 0.971, for a median 1.2x the time (33.0 to 39.7 s a clip, seed 2 side by side). Kept on the first stage's
     # loss alone (no check at the last stage's masks): Horse 2.32 with seed 0; the turned starts' pivots tried as
     # well: the Fox's Body, 3.33. Tried instead after the last stage (60 iterations at its lr) or after the middle
-    # one (60 at the first's lr), no turn won, the Enemy_Flying's forearm included
+    # one (60 at the first's lr), no turn won, the Enemy_Flying's forearm included. ``flip_iterations``: the
+    # first stage's reruns from the turns; 30 kept none (seed 1: 1.64 %, the Enemy_Flying 4.24), 90: seeds 1 / 2
+    # 1.55 / 1.64 % (Tuna 0.64 to 0.77 and Enemy_Flying 2.82 to 3.05 with seed 2)
     flips: int = 4
     flip_least: float = 0.005
+    flip_iterations: int = 60
     seed: int = 0
 
 
@@ -396,7 +399,8 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
             raise ValueError(f"an initial motion must be (T, J, 4) and (T, 3) with T={T}, J={J}; got "
                              f"{np.shape(qi)} and {np.shape(ti)}")
         starts.append((torch.as_tensor(qi, dtype=torch.float32), torch.as_tensor(ti, dtype=torch.float32)))
-    total_iters += (len(starts) - 1 + config.flips) * first.iterations + (config.stitch if len(starts) > 1 else 0)
+    total_iters += ((len(starts) - 1) * first.iterations + config.flips * config.flip_iterations
+                    + (config.stitch if len(starts) > 1 else 0))
     runs = []
     for s, s_tr in starts:
         q = s[1:].clone().requires_grad_(True)
@@ -441,7 +445,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
         q2 = turned[1:].clone().requires_grad_(True)
         tr2 = tr.detach().clone().requires_grad_(True)
         curves2: dict[str, list[float]] = {}
-        loss = fit_stage(first, view, q2, tr2, curves2)
+        loss = fit_stage(replace(first, iterations=config.flip_iterations), view, q2, tr2, curves2)
         entry = {"joint": joint, "best_loss": loss, "loss_before": best, "kept": False}
         if loss < best:
             with torch.no_grad():
@@ -450,7 +454,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
         flipped.append(entry)
         if entry["kept"]:
             best, q, tr, curves = loss, q2, tr2, curves2
-    done += (config.flips - len(candidates)) * first.iterations
+    done += (config.flips - len(candidates)) * config.flip_iterations
     stages_report = [{"mask_side": first.mask_side, "samples": view.samples.count,
                       "iterations": first.iterations, "best_loss": best,
                       "start_losses": [r[0] for r in runs[:len(starts)]],
