@@ -48,6 +48,7 @@ from services.animation.deform import SurfacePoints, joint_transforms, skin
 from services.animation.silhouette import (MaskTarget, coverage_pairs, coverage_term, outside_term, sample_at,
                                            sample_density, signed_distance)
 from services.animation.visibility import point_visible
+from services.rig.kinematics import quat_to_matrix
 
 REFERENCE = 256.0
 
@@ -390,9 +391,9 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
             cost = cost + w.colour * _colour_term(view, uv_s, coloured, per_frame=True)
         return cost
 
+    pivots = _pivots(parents, samples)
     with torch.no_grad():
-        turned = _root_starts(config.starts or ((),), rest, cam.rotation, lambda quats: score(view, quats),
-                              _pivots(parents, samples))
+        turned = _root_starts(config.starts or ((),), rest, cam.rotation, lambda quats: score(view, quats), pivots)
     starts = [(s, torch.zeros(T, 3)) for s in turned]
     for qi, ti in initial:
         if np.shape(qi) != (T, J, 4) or np.shape(ti) != (T, 3):
@@ -438,7 +439,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
     flipped = []
     with torch.no_grad():
         candidates = _mirror_candidates(jt, parents, *full(q, tr), cam.centre, config.flips, config.flip_least,
-                                        skip=_pivots(parents, samples))
+                                        skip=pivots)
     for joint in candidates:
         with torch.no_grad():
             turned = _mirrored(jt, parents, *full(q, tr), joint, cam.centre)
@@ -593,21 +594,11 @@ def _root_starts(angle_sets: tuple[tuple[float, ...], ...], rest: torch.Tensor, 
     return starts
 
 
-def _global_quats(parents: list[int], quats: torch.Tensor) -> torch.Tensor:
-    """quats (T, J, 4) xyzw local -> (T, J, 4) each joint's rotation in the world."""
-    out = [quats[:, 0]]
-    for j in range(1, len(parents)):
-        out.append(losses.quat_mul(out[parents[j]], quats[:, j]))
-    return torch.stack(out, 1)
-
-
-def _mirrored(jt: torch.Tensor, parents: list[int], quats: torch.Tensor, translation: torch.Tensor, joint: int,
-              centre: np.ndarray) -> torch.Tensor:
-    """quats (T, J, 4) xyzw local, translation (T, 3), ``joint`` a non-root joint with children, centre (3,) the
-    camera centre -> (T, J, 4): ``joint``'s local rotation turned at every frame so that its children's mean lands
-    on the other point of its camera ray at the same distance from the joint (a bone's depth ambiguity in one
-    view: the point mirrored along its ray about the joint)."""
-    _, _, X = joint_transforms(jt, parents, quats, translation)
+def _mirror_turn(X: torch.Tensor, parents: list[int], joint: int, centre: np.ndarray) -> torch.Tensor:
+    """X (T, J, 3) posed joints, ``joint`` a non-root joint with children, centre (3,) the camera centre -> (T, 4)
+    xyzw: the turn about ``joint``, in the world, that takes its children's mean to the other point of its camera
+    ray at the same distance from the joint (a bone's depth ambiguity in one view: the point mirrored along its ray
+    about the joint). A bone along its ray has no such turn's axis, and gets none."""
     kids = [c for c, p in enumerate(parents) if p == joint]
     child, at = X[:, kids].mean(1), X[:, joint]
     ray = child - torch.as_tensor(centre, dtype=child.dtype)
@@ -616,28 +607,35 @@ def _mirrored(jt: torch.Tensor, parents: list[int], quats: torch.Tensor, transla
     d2 = d - 2.0 * (d * ray).sum(-1, keepdim=True) * ray
     a, b = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-9), d2 / d2.norm(dim=-1, keepdim=True).clamp_min(1e-9)
     Q = torch.cat([torch.linalg.cross(a, b), 1.0 + (a * b).sum(-1, keepdim=True)], -1)
-    ok = Q[:, 3:] > 1e-6  # a bone along its ray: the turn's axis is undefined, and it is left as it is
-    Q = torch.where(ok, Q / Q.norm(dim=-1, keepdim=True), torch.tensor([0.0, 0.0, 0.0, 1.0]))
-    Gp = _global_quats(parents, quats)[:, parents[joint]]
+    return torch.where(Q[:, 3:] > 1e-6, Q / Q.norm(dim=-1, keepdim=True), torch.tensor([0.0, 0.0, 0.0, 1.0]))
+
+
+def _mirrored(jt: torch.Tensor, parents: list[int], quats: torch.Tensor, translation: torch.Tensor, joint: int,
+              centre: np.ndarray) -> torch.Tensor:
+    """quats (T, J, 4) xyzw local, translation (T, 3), ``joint`` a non-root joint with children, centre (3,) the
+    camera centre -> (T, J, 4): ``joint``'s local rotation turned by :func:`_mirror_turn` at every frame."""
+    R, _, X = joint_transforms(jt, parents, quats, translation)
+    Q = _mirror_turn(X, parents, joint, centre)
+    # the world turn in the parent's frame: its axis rotated by the inverse of the parent's world rotation
+    axis = (R[:, parents[joint]].transpose(-1, -2) @ Q[:, :3, None])[..., 0]
     out = quats.clone()
-    out[:, joint] = losses.quat_mul(losses.quat_conj(Gp), losses.quat_mul(Q, losses.quat_mul(Gp, quats[:, joint])))
+    out[:, joint] = losses.quat_mul(torch.cat([axis, Q[:, 3:]], -1), quats[:, joint])
     return out
 
 
 def _mirror_candidates(jt: torch.Tensor, parents: list[int], quats: torch.Tensor, translation: torch.Tensor,
                        centre: np.ndarray, count: int, least: float, skip: Sequence[int] = ()) -> list[int]:
     """quats (T, J, 4) xyzw local, translation (T, 3), centre (3,) the camera centre -> the ``count`` joints
-    whose :func:`_mirrored` moves their children furthest (mean over frames), of those it moves by at least
+    whose :func:`_mirror_turn` moves their children furthest (mean over frames), of those it moves by at least
     ``least``; the joints in ``skip`` (the turned starts' pivots, whose other side those starts try) are not
     tried."""
     _, _, X = joint_transforms(jt, parents, quats, translation)
     moved = {}
     for j in range(1, len(parents)):
         if j in parents and j not in skip:
-            kids = [c for c, p in enumerate(parents) if p == j]
-            _, _, Xm = joint_transforms(jt, parents, _mirrored(jt, parents, quats, translation, j, centre),
-                                        translation)
-            moved[j] = float((Xm[:, kids] - X[:, kids]).norm(dim=-1).mean())
+            offsets = X[:, [c for c, p in enumerate(parents) if p == j]] - X[:, j:j + 1]  # (T, K, 3)
+            turned = offsets @ quat_to_matrix(_mirror_turn(X, parents, j, centre)).transpose(-1, -2)
+            moved[j] = float((turned - offsets).norm(dim=-1).mean())
     ranked = sorted((j for j in moved if moved[j] >= least), key=lambda j: -moved[j])
     return ranked[:count]
 
