@@ -24,7 +24,8 @@ ray at the same distance from the joint), and a fit that took the wrong side ear
 Enemy_Flying held its left forearm behind the body for the whole clip, its hand 18 % of the diagonal off. So the
 first stage's result is then tried with each of the few bones whose other side lies furthest turned to that side
 at every frame (:func:`_mirror_candidates`, :func:`_mirrored`), the stage rerun from there, and the turn kept where
-both the stage's loss and the last stage's terms prefer it.
+both the stage's loss and the last stage's terms prefer it; where one is kept, the fit without the turns goes on
+through the later stages as well, and the one that ends lower wins.
 
 Image-space terms are in pixels of a ``reference`` resolution (256 on the long side), whatever resolution each
 term is computed at, so fixed weights replace the paper's calibration at iteration 0 (which divides by the RGB
@@ -178,6 +179,12 @@ class Config:
     # one (60 at the first's lr), no turn won, the Enemy_Flying's forearm included. ``flip_iterations``: the
     # first stage's reruns from the turns; 30 kept none (seed 1: 1.64 %, the Enemy_Flying 4.24), 90: seeds 1 / 2
     # 1.55 / 1.64 % (Tuna 0.64 to 0.77 and Enemy_Flying 2.82 to 3.05 with seed 2)
+    # Where a turn is kept, the fit without it goes on through the later stages too and the lower final loss
+    # wins: the Horse's wrong back-leg turn ends higher (0.804 against 0.731 with seed 1). On another machine
+    # (an AMD EPYC, where the same code and seeds give other figures: the Tuna 0.90 % with seed 0, not 0.48),
+    # seeds 0 / 1 / 2 against keeping every kept turn: 1.54 / 1.54 / 1.58 to 1.54 / 1.49 / 1.53 % (Horse 2.24 /
+    # 2.18 to 1.76 / 1.73 with seeds 1 / 2; Shark 0.86 / 0.80 to 0.88 / 0.82 with seeds 0 / 2, where the two
+    # ended within 0.001); the clips with a kept turn take 1.3-1.6x as long, seed 0's median 83 to 101 s a clip
     flips: int = 4
     flip_least: float = 0.005
     flip_iterations: int = 60
@@ -272,13 +279,12 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
                                                    torch.stack([ta[:-1], tb[1:]], 1))
                                          for qb, tb in fits]) for qa, ta in fits])
 
-    total_iters = sum(s.iterations for s in config.stages)
-    done, t0 = 0, time.perf_counter()
+    bar = _Progress(progress, sum(s.iterations for s in config.stages))
+    t0 = time.perf_counter()
 
     def fit_stage(stage: Stage, view: _View, q: torch.Tensor, tr: torch.Tensor, curves: dict[str, list[float]]
                   ) -> float:
         """Runs one stage on the leaves q (T-1, J, 4), tr (T-1, 3) in place; returns its best loss."""
-        nonlocal done
         scam, target = view.camera, view.target
         if use_flow:  # which tracked points the current estimate shows at each frame (fixed for the stage)
             with torch.no_grad():
@@ -355,17 +361,15 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
                     tr.copy_(best_state[1])
                 opt, base = make_opt()
                 since_best, k, decay = 0, 0, decay * config.reset_lr_decay
-                continue
-            opt.step()
-            with torch.no_grad():
-                q /= q.norm(dim=-1, keepdim=True)
-            k += 1
-            for name, v in terms.items():
-                curves.setdefault(name, []).append(float(v.detach()))
-            curves.setdefault("total", []).append(value)
-            done += 1
-            if progress is not None:
-                progress(100.0 * done / total_iters)
+            else:
+                opt.step()
+                with torch.no_grad():
+                    q /= q.norm(dim=-1, keepdim=True)
+                k += 1
+                for name, v in terms.items():
+                    curves.setdefault(name, []).append(float(v.detach()))
+                curves.setdefault("total", []).append(value)
+            bar.advance()
         with torch.no_grad():
             q.copy_(best_state[0])
             tr.copy_(best_state[1])
@@ -400,8 +404,8 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
             raise ValueError(f"an initial motion must be (T, J, 4) and (T, 3) with T={T}, J={J}; got "
                              f"{np.shape(qi)} and {np.shape(ti)}")
         starts.append((torch.as_tensor(qi, dtype=torch.float32), torch.as_tensor(ti, dtype=torch.float32)))
-    total_iters += ((len(starts) - 1) * first.iterations + config.flips * config.flip_iterations
-                    + (config.stitch if len(starts) > 1 else 0))
+    bar.grow((len(starts) - 1) * first.iterations + config.flips * config.flip_iterations
+             + (config.stitch if len(starts) > 1 else 0))
     runs = []
     for s, s_tr in starts:
         q = s[1:].clone().requires_grad_(True)
@@ -426,7 +430,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
                 runs.append((loss, q, tr, curves))
                 chosen = len(runs) - 1
         else:
-            done += config.stitch
+            bar.advance(config.stitch)
     best, q, tr, curves = runs[chosen]
 
     def settled(q: torch.Tensor, tr: torch.Tensor) -> float:
@@ -436,7 +440,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
         return float(score(views[-1], qf, tf, colour=use_colour).mean()
                      + config.stages[-1].priors * prior_cost(prior_terms(qf, tf)))
 
-    flipped = []
+    flipped, unturned = [], (q, tr, curves)
     with torch.no_grad():
         candidates = _mirror_candidates(jt, parents, *full(q, tr), cam.centre, config.flips, config.flip_least,
                                         skip=pivots)
@@ -455,22 +459,53 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
         flipped.append(entry)
         if entry["kept"]:
             best, q, tr, curves = loss, q2, tr2, curves2
-    done += (config.flips - len(candidates)) * config.flip_iterations
+    bar.advance((config.flips - len(candidates)) * config.flip_iterations)
+    # a kept turn is decided by the finished fits: the unturned one goes on through the later stages as well
+    fits = [(q, tr, curves)]
+    if any(e["kept"] for e in flipped) and len(config.stages) > 1:
+        fits.append(unturned)
+        bar.grow(sum(s.iterations for s in config.stages[1:]))
+    later = [[fit_stage(stage, view, *fit) for stage, view in zip(config.stages[1:], views[1:])] for fit in fits]
+    pick = min(range(len(fits)), key=lambda i: later[i][-1] if later[i] else best)
+    q, tr, curves = fits[pick]
     stages_report = [{"mask_side": first.mask_side, "samples": view.samples.count,
                       "iterations": first.iterations, "best_loss": best,
                       "start_losses": [r[0] for r in runs[:len(starts)]],
                       "start": chosen if chosen < len(starts) else "stitched",
                       "initial_starts": len(initial),  # how many of start_losses, at its end, are theirs
-                      "stitched": stitched, "flipped": flipped}]
-    for stage, view in zip(config.stages[1:], views[1:]):
-        best = fit_stage(stage, view, q, tr, curves)
+                      "stitched": stitched, "flipped": flipped,
+                      # the final losses with the kept turns and without them, where they were kept
+                      "turned_final": [later[0][-1], later[1][-1]] if len(fits) > 1 else None,
+                      "turns_kept": pick == 0 and any(e["kept"] for e in flipped)}]
+    for stage, view, loss in zip(config.stages[1:], views[1:], later[pick]):
         stages_report.append({"mask_side": stage.mask_side, "samples": view.samples.count,
-                              "iterations": stage.iterations, "best_loss": best})
+                              "iterations": stage.iterations, "best_loss": loss})
     with torch.no_grad():
         qf, tf = full(q, tr)
-    report = {"seconds": time.perf_counter() - t0, "iterations": total_iters, "stages": stages_report,
+    report = {"seconds": time.perf_counter() - t0, "iterations": bar.total, "stages": stages_report,
               "curves": curves}
     return qf.numpy(), tf.numpy(), report
+
+
+class _Progress:
+    """A percentage over a count of iterations that can grow as the fit goes: after a growth the rest of the bar
+    spreads over what is left, so the percentage never goes back. ``callback`` (or None) gets 0..100."""
+
+    def __init__(self, callback: Callable[[float], None] | None, total: int):
+        self.callback, self.total, self.done = callback, total, 0
+        self.shown = 0.0
+        self.base = (0.0, 0)  # the percentage shown and the iterations done at the last growth
+
+    def grow(self, iterations: int) -> None:
+        self.total += iterations
+        self.base = (self.shown, self.done)
+
+    def advance(self, iterations: int = 1) -> None:
+        self.done += iterations
+        shown, done = self.base
+        self.shown = min(100.0, shown + (100.0 - shown) * (self.done - done) / max(self.total - done, 1))
+        if self.callback is not None:
+            self.callback(self.shown)
 
 
 @dataclass

@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from services.animation import losses
 from services.animation.deform import SurfacePoints, joint_transforms
-from services.animation.optimize import _mirror_candidates, _mirrored, _pivots, _root_starts, _viterbi
+from services.animation.optimize import _mirror_candidates, _mirrored, _pivots, _Progress, _root_starts, _viterbi
 from services.animation.silhouette import (MaskTarget, coverage_pairs, coverage_term, outside_term, sample_at,
                                            sample_density)
 
@@ -236,3 +236,18 @@ def test_the_bones_tried_on_their_other_side_are_those_out_of_the_image_plane():
     assert _mirror_candidates(joints, parents, quats, still, centre, count=3, least=0.3) == []
     # a forearm that stays in the image plane is not worth a try
     assert _mirror_candidates(joints, parents, _arm(0.0)[2], still, centre, count=3, least=0.1) == []
+
+
+def test_progress_never_goes_back_when_the_fit_finds_more_to_do():
+    """The fit adds iterations as it goes (more starts, a kept turn carried through the later stages): the bar
+    spreads what is left over them instead of going back, and ends at 100 with the last iteration."""
+    seen = []
+    bar = _Progress(seen.append, 100)
+    for _ in range(60):
+        bar.advance()
+    assert seen[-1] == 60.0
+    bar.grow(100)  # 140 iterations left where 40 were
+    bar.advance()
+    assert seen[-1] > 60.0 and abs(seen[-1] - (60.0 + 40.0 / 140)) < 1e-9
+    bar.advance(139)
+    assert seen[-1] == 100.0 and all(b >= a for a, b in zip(seen, seen[1:]))
