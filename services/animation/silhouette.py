@@ -133,7 +133,9 @@ def coverage_pairs(uv: torch.Tensor, target: MaskTarget, radius: float) -> Cover
     for t, fg in enumerate(target.fg):
         if len(fg) == 0:
             continue
-        gap, idx = cKDTree(pts[t]).query(fg.numpy())
+        # an unbalanced tree builds in half the time and answers the same nearest-neighbour queries
+        tree = cKDTree(pts[t], balanced_tree=False, compact_nodes=False)
+        gap, idx = tree.query(fg.numpy())
         far = np.nonzero(gap > radius)[0]
         frames.append(np.full(len(far), t))
         pixels.append(fg[torch.as_tensor(far)])
