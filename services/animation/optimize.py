@@ -440,7 +440,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
         return float(score(views[-1], qf, tf, colour=use_colour).mean()
                      + config.stages[-1].priors * prior_cost(prior_terms(qf, tf)))
 
-    flipped, unturned = [], (q, tr, curves)
+    flipped, unturned = [], (best, q, tr, curves)
     with torch.no_grad():
         candidates = _mirror_candidates(jt, parents, *full(q, tr), cam.centre, config.flips, config.flip_least,
                                         skip=pivots)
@@ -461,13 +461,15 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
             best, q, tr, curves = loss, q2, tr2, curves2
     bar.advance((config.flips - len(candidates)) * config.flip_iterations)
     # a kept turn is decided by the finished fits: the unturned one goes on through the later stages as well
-    fits = [(q, tr, curves)]
-    if any(e["kept"] for e in flipped) and len(config.stages) > 1:
+    fits = [(best, q, tr, curves)]
+    any_kept = any(e["kept"] for e in flipped)
+    if any_kept and len(config.stages) > 1:
         fits.append(unturned)
         bar.grow(sum(s.iterations for s in config.stages[1:]))
-    later = [[fit_stage(stage, view, *fit) for stage, view in zip(config.stages[1:], views[1:])] for fit in fits]
-    pick = min(range(len(fits)), key=lambda i: later[i][-1] if later[i] else best)
-    q, tr, curves = fits[pick]
+    later = [[fit_stage(stage, view, *fit[1:]) for stage, view in zip(config.stages[1:], views[1:])]
+             for fit in fits]
+    pick = min(range(len(fits)), key=lambda i: later[i][-1]) if len(fits) > 1 else 0
+    best, q, tr, curves = fits[pick]
     stages_report = [{"mask_side": first.mask_side, "samples": view.samples.count,
                       "iterations": first.iterations, "best_loss": best,
                       "start_losses": [r[0] for r in runs[:len(starts)]],
@@ -476,7 +478,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
                       "stitched": stitched, "flipped": flipped,
                       # the final losses with the kept turns and without them, where they were kept
                       "turned_final": [later[0][-1], later[1][-1]] if len(fits) > 1 else None,
-                      "turns_kept": pick == 0 and any(e["kept"] for e in flipped)}]
+                      "turns_kept": any_kept and pick == 0}]
     for stage, view, loss in zip(config.stages[1:], views[1:], later[pick]):
         stages_report.append({"mask_side": stage.mask_side, "samples": view.samples.count,
                               "iterations": stage.iterations, "best_loss": loss})
