@@ -441,6 +441,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
                      + config.stages[-1].priors * prior_cost(prior_terms(qf, tf)))
 
     flipped, unturned = [], (best, q, tr, curves)
+    settled_now = None  # settled(q, tr) of the current fit, once a try needs it
     with torch.no_grad():
         candidates = _mirror_candidates(jt, parents, *full(q, tr), cam.centre, config.flips, config.flip_least,
                                         skip=pivots)
@@ -454,11 +455,13 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
         entry = {"joint": joint, "best_loss": loss, "loss_before": best, "kept": False}
         if loss < best:
             with torch.no_grad():
-                entry.update(settled=settled(q2, tr2), settled_before=settled(q, tr))
+                if settled_now is None:
+                    settled_now = settled(q, tr)
+                entry.update(settled=settled(q2, tr2), settled_before=settled_now)
             entry["kept"] = entry["settled"] < entry["settled_before"]
         flipped.append(entry)
         if entry["kept"]:
-            best, q, tr, curves = loss, q2, tr2, curves2
+            best, q, tr, curves, settled_now = loss, q2, tr2, curves2, entry["settled"]
     bar.advance((config.flips - len(candidates)) * config.flip_iterations)
     # a kept turn is decided by the finished fits: the unturned one goes on through the later stages as well
     fits = [(best, q, tr, curves)]
