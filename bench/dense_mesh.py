@@ -1,10 +1,11 @@
 """Benchmark of rig + animate on dense meshes: wall time per stage and peak RSS, up to the upload limit.
 
-    .venv/bin/python bench/dense_mesh.py [--levels 0 2 4] [--camera auto] [--json OUT]
+    .venv/bin/python bench/dense_mesh.py [--levels 0 2 4] [--faces 1000000] [--camera auto] [--json OUT]
 
 The bundled example ``examples/fish/fish.glb`` subdivided ``level`` times (4x the faces each: level 4 is 426k
-faces, under the service's 1M-face limit) is rigged with the geometric fallbacks (``rig_mesh``) and animated from
-the example's video (``animate``, 10 fps, 5 s), each level in a fresh interpreter. Prints the rig's time, the
+faces), or to ``--faces`` faces (whole subdivisions while they stay within it, then its largest faces split in
+four until it is reached: 1000000 is the service's upload limit), is rigged with the geometric fallbacks
+(``rig_mesh``) and animated from the example's video (``animate``, 10 fps, 5 s), each mesh in a fresh interpreter. Prints the rig's time, the
 animate stages' times (``report["timings"]``) and the peak RSS of the process during each part (sampled every
 0.2 s).
 """
@@ -42,7 +43,21 @@ class _PeakRSS:
             time.sleep(0.2)
 
 
-def _measure(level: int, camera: str) -> dict:
+def _subdivided(V, F, level: int | None, faces: int | None):
+    """(V, F) subdivided ``level`` times, or towards ``faces`` faces (whole levels, then the largest faces)."""
+    import numpy as np
+    import trimesh
+
+    while (level is not None and level > 0) or (faces is not None and 4 * len(F) <= faces):
+        V, F = trimesh.remesh.subdivide(V, F)
+        level = None if level is None else level - 1
+    if faces is not None and faces > len(F):
+        area = trimesh.triangles.area(V[F])
+        V, F = trimesh.remesh.subdivide(V, F, face_index=np.argsort(-area)[: (faces - len(F)) // 3])
+    return V, F
+
+
+def _measure(level: int | None, faces: int | None, camera: str) -> dict:
     import numpy as np
     import trimesh
 
@@ -53,8 +68,7 @@ def _measure(level: int, camera: str) -> dict:
     rss = _PeakRSS()
     mesh = load_mesh(EXAMPLE / "fish.glb")
     V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-    for _ in range(level):
-        V, F = trimesh.remesh.subdivide(V, F)
+    V, F = _subdivided(V, F, level, faces)
     mesh = trimesh.Trimesh(V, F, process=False)
     rss.part = "rig"
     t0 = time.perf_counter()
@@ -74,21 +88,23 @@ def _measure(level: int, camera: str) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--levels", type=int, nargs="+", default=[0, 2, 4])
+    ap.add_argument("--levels", type=int, nargs="*", default=[0, 2, 4])
+    ap.add_argument("--faces", type=int, nargs="*", default=[], help="also meshes of about these many faces")
     ap.add_argument("--camera", default="auto")
     ap.add_argument("--json", type=Path)
-    ap.add_argument("--one", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--one", nargs=2, help=argparse.SUPPRESS)  # "level"|"faces", N: one mesh, in this process
     args = ap.parse_args()
     if args.one is not None:
-        print(json.dumps(_measure(args.one, args.camera)))
+        kind, n = args.one[0], int(args.one[1])
+        print(json.dumps(_measure(n if kind == "level" else None, n if kind == "faces" else None, args.camera)))
         return
     rows = []
-    for level in args.levels:
-        out = subprocess.run([sys.executable, __file__, "--one", str(level), "--camera", args.camera],
+    for kind, n in [("level", n) for n in args.levels] + [("faces", n) for n in args.faces]:
+        out = subprocess.run([sys.executable, __file__, "--one", kind, str(n), "--camera", args.camera],
                              capture_output=True, text=True, check=True).stdout
         rows.append(json.loads(out.strip().splitlines()[-1]))
         r = rows[-1]
-        print(f"level {level}: V={r['vertices']} F={r['faces']} J={r['joints']}  rig {r['rig_s']:.1f} s  "
+        print(f"{kind} {n}: V={r['vertices']} F={r['faces']} J={r['joints']}  rig {r['rig_s']:.1f} s  "
               f"animate {r['animate_s']:.1f} s {r['timings']}  IoU {r['iou']:.3f}  peak RSS MB {r['peak_rss_mb']}",
               flush=True)
     if args.json:

@@ -4,10 +4,10 @@ against 20 s for the backward passes, before the tree settings).
 
     .venv/bin/python bench/silhouette.py [--repeats 20] [--frames 50]
 
-At each of the default schedule's stages (mask side, samples), the masks are a 2:1 ellipse that moves across the
-frames and the samples are spread over it with a pixel of noise, as the fit's projected surface would be. Prints
-the median milliseconds per call over ``--repeats`` (one thread: the k-d trees use one) and the uncovered edge
-pixels found, which any change of the tree must leave as they are.
+At each of the default schedule's stages (mask side, samples, mask-edge pixels kept), the masks are a 2:1 ellipse
+that moves across the frames and the samples are spread over it with a pixel of noise, as the fit's projected
+surface would be. Prints the median milliseconds per call over ``--repeats`` (one thread: the k-d trees use one)
+and the uncovered edge pixels found, which any change of the tree must leave as they are.
 """
 from __future__ import annotations
 
@@ -29,13 +29,14 @@ from services.animation.silhouette import MaskTarget, coverage_pairs  # noqa: E4
 FULL = 512  # the video masks' side
 
 
-def _case(side: int, samples: int, frames: int, rng: np.random.Generator) -> tuple[MaskTarget, torch.Tensor]:
+def _case(side: int, samples: int, edge_points: int, frames: int, rng: np.random.Generator
+          ) -> tuple[MaskTarget, torch.Tensor]:
     """Masks (frames, FULL, FULL) -> the target at ``side``, and samples uv (frames, samples, 2) over them."""
     yy, xx = np.mgrid[:FULL, :FULL]
     centres = np.linspace(0.35, 0.65, frames) * FULL
     masks = np.stack([((xx - c) / (0.25 * FULL)) ** 2 + ((yy - FULL / 2) / (0.125 * FULL)) ** 2 <= 1
                       for c in centres])
-    target = MaskTarget.from_masks(masks, side, side)
+    target = MaskTarget.from_masks(masks, side, side, max_points=edge_points)
     r = np.sqrt(rng.uniform(0, 1, (frames, samples)))
     a = rng.uniform(0, 2 * np.pi, (frames, samples))
     s = side / FULL
@@ -50,8 +51,9 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=50)
     args = ap.parse_args()
     rng = np.random.default_rng(0)
-    for stage in Config().stages:
-        target, uv = _case(stage.mask_side, stage.samples, args.frames, rng)
+    config = Config()
+    for stage in config.stages:
+        target, uv = _case(stage.mask_side, stage.samples, config.edge_points_at(stage.mask_side), args.frames, rng)
         radius = 0.75 / np.sqrt(stage.samples / float(target.area.mean()))
         times = []
         for _ in range(args.repeats):

@@ -114,9 +114,16 @@ class Config:
     # but the tube's jitter 1.20 to 1.51; x0.1 in the middle stage as well: 1.71 %. With those priors, 200 iterations
     # in the last stage instead of 100: seeds 0 / 1 / 2, 1.71 / 1.71 / 1.75 to 1.64 / 1.64 / 1.67 % (Character 3.54 /
     # 3.42 / 3.95 to 3.14 / 3.00 / 3.47, Horse 1.93 / 2.05 / 1.95 to 1.69 / 1.76 / 1.73; Fox 2.66 / 2.60 / 2.62 to 2.74
-    # / 2.66 / 2.68) for a median 22 to 29 s a clip; 140: 1.68 / 1.68 / 1.72 %; 300: 1.62 % (seed 0) for 35 s
+    # / 2.66 / 2.68) for a median 22 to 29 s a clip; 140: 1.68 / 1.68 / 1.72 %; 300: 1.62 % (seed 0) for 35 s.
+    # With fewer mask-edge pixels on the small stages (``edge_points``), which pays for it, 300 instead of 200
+    # (an AMD EPYC machine, seeds 0 / 1 / 2): 1.542 / 1.488 / 1.533 to 1.496 / 1.481 / 1.540 % (Character 3.14 /
+    # 3.00 / 3.47 to 2.87 / 2.84 / 3.12, Horse 1.69 / 1.76 / 1.73 to 1.57 / 1.61 / 1.60; Fox 2.71 / 2.66 / 2.79 to
+    # 2.79 / 2.79 / 3.18, Tuna 0.64 to 0.76 and Koi 0.42 to 0.55 with seed 2), IoU 0.971 both, for 1.04-1.17x the
+    # time (side by side: the timing clip 58.0 to 60.5 s, the fish demo 59.0 to 64.4 s, the crocodile, whose fit
+    # keeps a turn and so runs the last stage twice, 73.7 to 86.1 s); 400: 1.486 / 1.473 / 1.529 % for 1.17x the
+    # timing clip's time of 300 (the Fox 2.84 / 2.76 / 2.96 without the cap: the iterations hurt it, not the cap)
     stages: tuple[Stage, ...] = (Stage(64, 1200, 60, 3e-2, priors=0.1), Stage(128, 2400, 100, 1e-2, priors=0.3),
-                                 Stage(256, 4800, 200, 5e-3, priors=0.1))
+                                 Stage(256, 4800, 300, 5e-3, priors=0.1))
     weights: Weights = field(default_factory=Weights)
     # the same AdamW first steps: warmed up over 20 steps instead of 10, 9-clip bench, seeds 0 / 1 / 2: 1.89 / 1.88 /
     # 1.90 to 1.81 / 1.90 / 1.88 % joint error (Enemy_Flying 4.44 / 4.44 / 4.17 to 4.19 / 4.11 / 4.09, Tuna 0.56 /
@@ -188,7 +195,16 @@ class Config:
     flips: int = 4
     flip_least: float = 0.005
     flip_iterations: int = 60
+    # mask-edge pixels kept per frame (a seeded subset) at the reference side; a stage's smaller masks keep fewer
+    # in proportion to their side, about as many per working pixel of edge (1,000 at 64 px, where 4,000 made the
+    # first stage's coverage assignment its costliest step). Alone, seeds 0 / 1 / 2 on the 9-clip bench: 1.542 /
+    # 1.489 / 1.534 to 1.506 / 1.510 / 1.583 % joint error, the median clip 101 to 86 s (seed 0, side by side)
+    edge_points: int = 4000
     seed: int = 0
+
+    def edge_points_at(self, side: int) -> int:
+        """How many mask-edge pixels a stage whose masks' long side is ``side`` keeps per frame."""
+        return max(1, round(self.edge_points * side / REFERENCE))
 
 
 @dataclass
@@ -376,8 +392,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
         return best
 
     first = config.stages[0]
-    views = [_view(jt, parents, rest[:1], samples, obs, stage, use_colour, config.depth_term_tolerance)
-             for stage in config.stages]
+    views = [_view(jt, parents, rest[:1], samples, obs, stage, config, use_colour) for stage in config.stages]
     view = views[0]
 
     def score(view: _View, quats: torch.Tensor, translation: torch.Tensor | None = None, colour: bool = False
@@ -532,10 +547,12 @@ class _View:
 
 
 def _view(jt: torch.Tensor, parents: list[int], rest: torch.Tensor, samples: SurfacePoints, obs: Observations,
-          stage: Stage, colour: bool, tol: float) -> _View:
+          stage: Stage, config: Config, colour: bool) -> _View:
     """rest (1, J, 4) identity quaternions: frame 0's projection measures the samples' density (and, with
-    ``colour``, shows which samples frame 0's colours belong to: those no other sample hides by more than ``tol``)."""
-    target = _mask_target(obs.masks, obs.camera, stage.mask_side)
+    ``colour``, shows which samples frame 0's colours belong to: those no other sample hides by more than the
+    config's ``depth_term_tolerance``)."""
+    tol = config.depth_term_tolerance
+    target = _mask_target(obs.masks, obs.camera, stage.mask_side, config.edge_points_at(stage.mask_side))
     scam = obs.camera.resized(*target.size)
     sub = SurfacePoints(samples.rest[: stage.samples], samples.joint[: stage.samples],
                         samples.weight[: stage.samples])
@@ -694,9 +711,10 @@ def _viterbi(unary: torch.Tensor, pair: torch.Tensor) -> torch.Tensor:
     return torch.as_tensor(path[::-1])
 
 
-def _mask_target(masks: np.ndarray, cam: Camera, side: int) -> MaskTarget:
+def _mask_target(masks: np.ndarray, cam: Camera, side: int, edge_points: int) -> MaskTarget:
     scale = side / max(cam.width, cam.height)
-    return MaskTarget.from_masks(masks, max(1, round(cam.width * scale)), max(1, round(cam.height * scale)))
+    return MaskTarget.from_masks(masks, max(1, round(cam.width * scale)), max(1, round(cam.height * scale)),
+                                 max_points=edge_points)
 
 
 def _lr_factor(k: int, n: int, warmup: int, floor: float) -> float:
