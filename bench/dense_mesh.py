@@ -5,9 +5,9 @@
 The bundled example ``examples/fish/fish.glb`` subdivided ``level`` times (4x the faces each: level 4 is 426k
 faces), or to ``--faces`` faces (whole subdivisions while they stay within it, then its largest faces split in
 four until it is reached: 1000000 is the service's upload limit), is rigged with the geometric fallbacks
-(``rig_mesh``) and animated from the example's video (``animate``, 10 fps, 5 s), each mesh in a fresh interpreter. Prints the rig's time, the
-animate stages' times (``report["timings"]``) and the peak RSS of the process during each part (sampled every
-0.2 s).
+(``rig_mesh``) and animated from the example's video (``animate``, 10 fps, 5 s), each mesh in a fresh interpreter.
+Prints the rig's time, the animate stages' times (``report["timings"]``) and the peak RSS of the process during
+each part (sampled every 0.2 s).
 """
 from __future__ import annotations
 
