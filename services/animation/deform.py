@@ -78,8 +78,9 @@ def skin(points: SurfacePoints, R: torch.Tensor, t: torch.Tensor) -> torch.Tenso
 
 
 def pose_mesh(vertices: np.ndarray, weights: np.ndarray, joints: np.ndarray, parents, rotations: np.ndarray,
-              root_translation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Exact LBS of every vertex for every frame, without gradients.
+              root_translation: np.ndarray, chunk: int = 1 << 21) -> tuple[np.ndarray, np.ndarray]:
+    """Exact LBS of every vertex for every frame, without gradients, in runs of frames of at most ``chunk``
+    vertex-frames (the blend of all at once, (V, T, 3, 4) twice over, took 2.4 GB at 500k vertices x 50 frames).
 
     vertices (V, 3), weights (V, J), joints (J, 3), rotations (T, J, 4) xyzw, root_translation (T, 3) ->
     (posed vertices (T, V, 3), posed joints (T, J, 3)) float32.
@@ -89,4 +90,8 @@ def pose_mesh(vertices: np.ndarray, weights: np.ndarray, joints: np.ndarray, par
         R, t, pj = joint_transforms(torch.as_tensor(joints, dtype=torch.float32), list(map(int, parents)),
                                     torch.as_tensor(rotations, dtype=torch.float32),
                                     torch.as_tensor(root_translation, dtype=torch.float32))
-        return skin(pts, R, t).numpy(), pj.numpy()
+        posed = np.empty((R.shape[0], len(vertices), 3), np.float32)
+        step = max(1, chunk // max(len(vertices), 1))
+        for a in range(0, R.shape[0], step):
+            posed[a:a + step] = skin(pts, R[a:a + step], t[a:a + step]).numpy()
+        return posed, pj.numpy()

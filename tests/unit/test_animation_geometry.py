@@ -33,10 +33,11 @@ def test_topk_skinning_equals_dense_lbs(tube):
     q = Rotation.from_rotvec(rng.normal(0, 0.4, (5 * rig.num_joints, 3))).as_quat().reshape(5, rig.num_joints, 4)
     tr = rng.normal(0, 0.1, (5, 3))
     ref, ref_j = pose_vertices(*map(_f64, (V, rig.weights, rig.joints)), rig.parents.tolist(), _f64(q), _f64(tr))
-    ours, ours_j = pose_mesh(V, rig.weights, rig.joints, rig.parents, q, tr)
     assert max_influences(rig.weights) <= 4
-    np.testing.assert_allclose(ours, ref.numpy(), atol=1e-5)
-    np.testing.assert_allclose(ours_j, ref_j.numpy(), atol=1e-5)
+    for chunk in (1 << 21, 2 * len(V)):  # all frames at once, and two frames at a time (the last run one)
+        ours, ours_j = pose_mesh(V, rig.weights, rig.joints, rig.parents, q, tr, chunk=chunk)
+        np.testing.assert_allclose(ours, ref.numpy(), atol=1e-5)
+        np.testing.assert_allclose(ours_j, ref_j.numpy(), atol=1e-5)
 
 
 def test_barycentric_points_follow_their_face(tube):
