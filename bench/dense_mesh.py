@@ -43,21 +43,25 @@ class _PeakRSS:
             time.sleep(0.2)
 
 
-def _subdivided(V, F, level: int | None, faces: int | None):
-    """(V, F) subdivided ``level`` times, or towards ``faces`` faces (whole levels, then the largest faces)."""
+def _subdivided(V, F, kind: str, n: int):
+    """(V, F) subdivided ``n`` times (``kind`` "level"), or towards ``n`` faces ("faces": whole levels while they
+    stay within it, then the largest faces split in four)."""
     import numpy as np
     import trimesh
 
-    while (level is not None and level > 0) or (faces is not None and 4 * len(F) <= faces):
+    if kind == "level":
+        for _ in range(n):
+            V, F = trimesh.remesh.subdivide(V, F)
+        return V, F
+    while 4 * len(F) <= n:
         V, F = trimesh.remesh.subdivide(V, F)
-        level = None if level is None else level - 1
-    if faces is not None and faces > len(F):
+    if n > len(F):
         area = trimesh.triangles.area(V[F])
-        V, F = trimesh.remesh.subdivide(V, F, face_index=np.argsort(-area)[: (faces - len(F)) // 3])
+        V, F = trimesh.remesh.subdivide(V, F, face_index=np.argsort(-area)[: (n - len(F)) // 3])
     return V, F
 
 
-def _measure(level: int | None, faces: int | None, camera: str) -> dict:
+def _measure(kind: str, n: int, camera: str) -> dict:
     import numpy as np
     import trimesh
 
@@ -68,7 +72,7 @@ def _measure(level: int | None, faces: int | None, camera: str) -> dict:
     rss = _PeakRSS()
     mesh = load_mesh(EXAMPLE / "fish.glb")
     V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-    V, F = _subdivided(V, F, level, faces)
+    V, F = _subdivided(V, F, kind, n)
     mesh = trimesh.Trimesh(V, F, process=False)
     rss.part = "rig"
     t0 = time.perf_counter()
@@ -81,8 +85,8 @@ def _measure(level: int | None, faces: int | None, camera: str) -> dict:
     rss.part = "video+camera"
     _, report = animate(mesh, rig, EXAMPLE / "input.mp4", camera=camera, progress=progress)
     time.sleep(0.3)  # one more sample of the report part
-    return {"level": level, "vertices": len(V), "faces": len(F), "joints": rig.num_joints, "rig_s": rig_s,
-            "animate_s": report["seconds"], "timings": report["timings"], "iou": report["iou_mean"],
+    return {"level": n if kind == "level" else None, "vertices": len(V), "faces": len(F), "joints": rig.num_joints,
+            "rig_s": rig_s, "animate_s": report["seconds"], "timings": report["timings"], "iou": report["iou_mean"],
             "peak_rss_mb": {k: round(v) for k, v in rss.peak.items()}}
 
 
@@ -95,8 +99,7 @@ def main() -> None:
     ap.add_argument("--one", nargs=2, help=argparse.SUPPRESS)  # "level"|"faces", N: one mesh, in this process
     args = ap.parse_args()
     if args.one is not None:
-        kind, n = args.one[0], int(args.one[1])
-        print(json.dumps(_measure(n if kind == "level" else None, n if kind == "faces" else None, args.camera)))
+        print(json.dumps(_measure(args.one[0], int(args.one[1]), args.camera)))
         return
     rows = []
     for kind, n in [("level", n) for n in args.levels] + [("faces", n) for n in args.faces]:
