@@ -24,8 +24,8 @@ ray at the same distance from the joint), and a fit that took the wrong side ear
 Enemy_Flying held its left forearm behind the body for the whole clip, its hand 18 % of the diagonal off. So the
 first stage's result is then tried with each of the few bones whose other side lies furthest turned to that side
 at every frame (:func:`_mirror_candidates`, :func:`_mirrored`), the stage rerun from there, and the turn kept where
-both the stage's loss and the last stage's terms prefer it; where one is kept, the fit without the turns goes on
-through the later stages as well, and the one that ends lower wins.
+the stage's loss does not rise by more than a near tie and the last stage's terms prefer it; where one is kept,
+the fit without the turns goes on through the later stages as well, and the one that ends lower wins.
 
 Image-space terms are in pixels of a ``reference`` resolution (256 on the long side), whatever resolution each
 term is computed at, so fixed weights replace the paper's calibration at iteration 0 (which divides by the RGB
@@ -195,6 +195,13 @@ class Config:
     flips: int = 4
     flip_least: float = 0.005
     flip_iterations: int = 60
+    # how much higher (relative) a turn's rerun may end the first stage and still go on to the last stage's check:
+    # the small masks cannot always tell the sides apart. 0.005 against 0 (only a lower loss), 9-clip bench seeds
+    # 0-4: 1.496 / 1.481 / 1.540 / 1.481 / 1.677 to 1.496 / 1.481 / 1.540 / 1.481 / 1.510 % joint error (mean
+    # 1.535 to 1.502): with seed 4 the Enemy_Flying's forearm turn ends the rerun 0.26 % higher, is kept, and wins
+    # at the end (4.14 to 2.63 %); the other turns it lets through (the Fox's, the Tuna's, the Shark's) fail the
+    # check and change nothing
+    flip_tie: float = 0.005
     # mask-edge pixels kept per frame (a seeded subset) at the reference side; a stage's smaller masks keep fewer
     # in proportion to their side, about as many per working pixel of edge (1,000 at 64 px, where 4,000 made the
     # first stage's coverage assignment its costliest step). Alone, seeds 0 / 1 / 2 on the 9-clip bench: 1.542 /
@@ -392,7 +399,8 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
         return best
 
     first = config.stages[0]
-    views = [_view(jt, parents, rest[:1], samples, obs, stage, config, use_colour) for stage in config.stages]
+    views = [_view(jt, parents, rest[:1], samples, obs, stage, target, config, use_colour)
+             for stage, target in zip(config.stages, _mask_targets(obs.masks, obs.camera, config))]
     view = views[0]
 
     def score(view: _View, quats: torch.Tensor, translation: torch.Tensor | None = None, colour: bool = False
@@ -468,7 +476,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
         curves2: dict[str, list[float]] = {}
         loss = fit_stage(replace(first, iterations=config.flip_iterations), view, q2, tr2, curves2)
         entry = {"joint": joint, "best_loss": loss, "loss_before": best, "kept": False}
-        if loss < best:
+        if loss < best * (1.0 + config.flip_tie):
             with torch.no_grad():
                 if settled_now is None:
                     settled_now = settled(q, tr)
@@ -547,12 +555,11 @@ class _View:
 
 
 def _view(jt: torch.Tensor, parents: list[int], rest: torch.Tensor, samples: SurfacePoints, obs: Observations,
-          stage: Stage, config: Config, colour: bool) -> _View:
+          stage: Stage, target: MaskTarget, config: Config, colour: bool) -> _View:
     """rest (1, J, 4) identity quaternions: frame 0's projection measures the samples' density (and, with
     ``colour``, shows which samples frame 0's colours belong to: those no other sample hides by more than the
-    config's ``depth_term_tolerance``)."""
+    config's ``depth_term_tolerance``); ``target`` the stage's masks."""
     tol = config.depth_term_tolerance
-    target = _mask_target(obs.masks, obs.camera, stage.mask_side, config.edge_points_at(stage.mask_side))
     scam = obs.camera.resized(*target.size)
     sub = SurfacePoints(samples.rest[: stage.samples], samples.joint[: stage.samples],
                         samples.weight[: stage.samples])
@@ -711,10 +718,14 @@ def _viterbi(unary: torch.Tensor, pair: torch.Tensor) -> torch.Tensor:
     return torch.as_tensor(path[::-1])
 
 
-def _mask_target(masks: np.ndarray, cam: Camera, side: int, edge_points: int) -> MaskTarget:
-    scale = side / max(cam.width, cam.height)
-    return MaskTarget.from_masks(masks, max(1, round(cam.width * scale)), max(1, round(cam.height * scale)),
-                                 max_points=edge_points)
+def _mask_targets(masks: np.ndarray, cam: Camera, config: Config) -> list[MaskTarget]:
+    """masks (T, H0, W0) bool -> each stage's masks, their longer side its ``mask_side``."""
+    sizes = []
+    for stage in config.stages:
+        scale = stage.mask_side / max(cam.width, cam.height)
+        sizes.append((max(1, round(cam.width * scale)), max(1, round(cam.height * scale)),
+                      config.edge_points_at(stage.mask_side)))
+    return MaskTarget.at_sizes(masks, sizes)
 
 
 def _lr_factor(k: int, n: int, warmup: int, floor: float) -> float:

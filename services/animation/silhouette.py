@@ -50,10 +50,17 @@ class MaskTarget:
                    seed: int = 0) -> "MaskTarget":
         """masks (T, H0, W0) bool at full resolution; ``fg`` keeps the pixels within ``band`` working pixels of
         the mask's edge."""
-        rng = np.random.default_rng(seed)
+        return cls.at_sizes(masks, [(width, height, max_points)], band, seed)[0]
+
+    @classmethod
+    def at_sizes(cls, masks: np.ndarray, sizes: list[tuple[int, int, int]], band: float = 1.0, seed: int = 0
+                 ) -> list["MaskTarget"]:
+        """masks (T, H0, W0) bool -> one target per (width, height, max_points) of ``sizes``, each as
+        :meth:`from_masks` makes it; a frame's distance transforms, the costliest step, run once for all."""
+        rngs = [np.random.default_rng(seed) for _ in sizes]
         H0, W0 = masks.shape[1:]
-        sx, sy = width / W0, height / H0
-        sdfs, fgs, area, edge = [], [], [], []
+        scales = [(width / W0, height / H0) for width, height, _ in sizes]
+        sdfs, fgs, area, edge = ([[] for _ in sizes] for _ in range(4))
         for m in masks:
             u8 = m.astype(np.uint8)
             outside = cv2.distanceTransform(1 - u8, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
@@ -61,17 +68,18 @@ class MaskTarget:
             sdf = np.where(m, 0.5 - inside, outside - 0.5)  # the boundary runs half a pixel from the centres
             if not m.any():
                 sdf = np.zeros_like(sdf)
-            sdfs.append(cv2.resize(sdf, (width, height), interpolation=cv2.INTER_AREA) * (0.5 * (sx + sy)))
-            y, x = np.nonzero(m & (inside < band / (0.5 * (sx + sy))))
-            area.append(float(m.sum()) * sx * sy)
-            edge.append(max(len(x) * sx * sy / band, 1.0))
-            if len(x) > max_points:
-                keep = rng.choice(len(x), max_points, replace=False)
-                x, y = x[keep], y[keep]
-            pts = np.stack([(x + 0.5) * sx - 0.5, (y + 0.5) * sy - 0.5], 1)
-            fgs.append(torch.as_tensor(pts, dtype=torch.float32))
-        return cls(torch.as_tensor(np.stack(sdfs)).unsqueeze(1), fgs, torch.tensor(area),
-                   torch.tensor(edge), int(width), int(height))
+            for k, ((width, height, max_points), (sx, sy), rng) in enumerate(zip(sizes, scales, rngs)):
+                sdfs[k].append(cv2.resize(sdf, (width, height), interpolation=cv2.INTER_AREA) * (0.5 * (sx + sy)))
+                y, x = np.nonzero(m & (inside < band / (0.5 * (sx + sy))))
+                area[k].append(float(m.sum()) * sx * sy)
+                edge[k].append(max(len(x) * sx * sy / band, 1.0))
+                if len(x) > max_points:
+                    keep = rng.choice(len(x), max_points, replace=False)
+                    x, y = x[keep], y[keep]
+                pts = np.stack([(x + 0.5) * sx - 0.5, (y + 0.5) * sy - 0.5], 1)
+                fgs[k].append(torch.as_tensor(pts, dtype=torch.float32))
+        return [cls(torch.as_tensor(np.stack(sdfs[k])).unsqueeze(1), fgs[k], torch.tensor(area[k]),
+                    torch.tensor(edge[k]), int(width), int(height)) for k, (width, height, _) in enumerate(sizes)]
 
 
 def sample_at(maps: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:

@@ -41,6 +41,22 @@ def test_silhouette_terms_measure_offsets_in_pixels():
         assert 0.7 * (d - radius) / 2 < cov < 1.3 * (d - radius) / 2
 
 
+def test_targets_made_in_one_pass_equal_each_made_alone():
+    """The fit builds its stages' targets in one pass over the frames: each must be what its size alone gives,
+    the seeded subset of edge pixels included (a 64-px target keeps fewer than the frame's edge holds)."""
+    yy, xx = np.mgrid[:300, :400]
+    masks = np.stack([(xx - 200 - 3 * t) ** 2 / 150 ** 2 + (yy - 150) ** 2 / (60 + t) ** 2 < 1 for t in range(4)])
+    masks[2] = False
+    sizes = [(64, 48, 100), (256, 192, 4000), (128, 96, 300)]
+    assert len(MaskTarget.from_masks(masks, 64, 48, max_points=10 ** 6).fg[0]) > 100
+    for (width, height, points), target in zip(sizes, MaskTarget.at_sizes(masks, sizes)):
+        alone = MaskTarget.from_masks(masks, width, height, max_points=points)
+        assert target.size == (width, height) and len(target.fg[0]) <= points and len(target.fg[2]) == 0
+        assert torch.equal(target.sdf, alone.sdf) and torch.equal(target.area, alone.area)
+        assert torch.equal(target.edge_length, alone.edge_length)
+        assert all(torch.equal(a, b) for a, b in zip(target.fg, alone.fg))
+
+
 def test_per_frame_terms_tell_frames_apart_and_average_to_the_term():
     """What the optimiser's per-frame starts compare: frame 1 shifted 2 px costs more than frame 0 in place, and
     the per-frame values average to the term the fit minimises."""
