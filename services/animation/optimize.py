@@ -149,7 +149,10 @@ class Config:
     # 0.64 / 0.66, Enemy_Flying 4.19 / 4.11 / 4.09 to 4.24 / 4.23 / 4.17), IoU 0.968-0.969 either way; scale 2 (seed
     # 0 / 1 / 2): 1.73 / 1.79 / 1.91, 1: 1.85, 5: 1.78 (seed 0)
     track_scale: float | None = 3.0
-    coverage_refresh: int = 4  # iterations between re-assignments of uncovered mask-edge pixels to samples
+    # iterations between re-assignments of uncovered mask-edge pixels to samples; 8 would save a third of the
+    # assignment's time (12.7 s of the timing clip's 58.8) but, seeds 0 / 1 / 2: Character 2.87 / 2.84 / 3.12 to
+    # 3.15 / 3.18 / 3.45 %, Enemy_Flying 2.70 to 4.23 with seed 2 (Fox 2.79 / 2.79 / 3.18 to 2.70 / 2.60 / 2.96)
+    coverage_refresh: int = 4
     depth_tolerance: float = 0.1  # depth slack of the flow term's visibility test (longest side of the mesh: 1)
     # the depth term's: with 0.1 the far side of thin bodies seen side-on counted as seen (the Fox's correlation with
     # the true disparity was 0.4 at the true motion); 0.01 took the bench with true depth from 2.73 to 2.50 %
@@ -200,7 +203,8 @@ class Config:
     # 0-4: 1.496 / 1.481 / 1.540 / 1.481 / 1.677 to 1.496 / 1.481 / 1.540 / 1.481 / 1.510 % joint error (mean
     # 1.535 to 1.502): with seed 4 the Enemy_Flying's forearm turn ends the rerun 0.26 % higher, is kept, and wins
     # at the end (4.14 to 2.63 %); the other turns it lets through (the Fox's, the Tuna's, the Shark's) fail the
-    # check and change nothing
+    # check and change nothing. 0.01, on the fits with a turn 0.5-1 % higher: only the Shark with seed 4 moves
+    # (0.81 to 0.79 %, its turned fit losing at the end)
     flip_tie: float = 0.005
     # mask-edge pixels kept per frame (a seeded subset) at the reference side; a stage's smaller masks keep fewer
     # in proportion to their side, about as many per working pixel of edge (1,000 at 64 px, where 4,000 made the
