@@ -59,19 +59,21 @@ class MaskTarget:
         :meth:`from_masks` makes it; a frame's distance transforms, the costliest step, run once for all."""
         rngs = [np.random.default_rng(seed) for _ in sizes]
         H0, W0 = masks.shape[1:]
-        scales = [(width / W0, height / H0) for width, height, _ in sizes]
+        # (sx, sy, s): the working pixels per full-resolution pixel along x, along y, and their mean
+        scales = [(width / W0, height / H0, 0.5 * (width / W0 + height / H0)) for width, height, _ in sizes]
         sdfs, fgs, area, edge = ([[] for _ in sizes] for _ in range(4))
         for m in masks:
             u8 = m.astype(np.uint8)
             outside = cv2.distanceTransform(1 - u8, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
             inside = cv2.distanceTransform(u8, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
             sdf = np.where(m, 0.5 - inside, outside - 0.5)  # the boundary runs half a pixel from the centres
-            if not m.any():
+            pixels = float(m.sum())
+            if pixels == 0:
                 sdf = np.zeros_like(sdf)
-            for k, ((width, height, max_points), (sx, sy), rng) in enumerate(zip(sizes, scales, rngs)):
-                sdfs[k].append(cv2.resize(sdf, (width, height), interpolation=cv2.INTER_AREA) * (0.5 * (sx + sy)))
-                y, x = np.nonzero(m & (inside < band / (0.5 * (sx + sy))))
-                area[k].append(float(m.sum()) * sx * sy)
+            for k, ((width, height, max_points), (sx, sy, s), rng) in enumerate(zip(sizes, scales, rngs)):
+                sdfs[k].append(cv2.resize(sdf, (width, height), interpolation=cv2.INTER_AREA) * s)
+                y, x = np.nonzero(m & (inside < band / s))
+                area[k].append(pixels * sx * sy)
                 edge[k].append(max(len(x) * sx * sy / band, 1.0))
                 if len(x) > max_points:
                     keep = rng.choice(len(x), max_points, replace=False)
