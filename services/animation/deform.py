@@ -6,11 +6,10 @@ O(points * k) instead of O(points * joints), which is what lets every frame be p
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from services.geometry.surface_samples import face_points
 from services.rig.kinematics import forward_kinematics, quat_to_matrix, skinning_transforms
@@ -23,10 +22,25 @@ class SurfacePoints:
     rest: torch.Tensor
     joint: torch.Tensor
     weight: torch.Tensor
+    _lbs: dict[int, torch.Tensor] = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
     def count(self) -> int:
         return int(self.rest.shape[0])
+
+    def lbs_matrix(self, num_joints: int) -> torch.Tensor:
+        """Sparse (N, J*4) COO, made once per J: row n holds point n's weight of its k-th joint j times its
+        homogeneous rest position (x, y, z, 1) at columns 4j..4j+3, so that a frame's posed points are this
+        times the joints' [R | t] transposed and stacked (:func:`skin`)."""
+        if num_joints not in self._lbs:
+            N, K = self.joint.shape
+            h = torch.cat([self.rest, torch.ones(N, 1)], dim=1)  # (N, 4)
+            rows = torch.arange(N).repeat_interleave(K * 4)
+            cols = (self.joint[:, :, None] * 4 + torch.arange(4)).reshape(-1)
+            values = (self.weight[:, :, None] * h[:, None, :]).reshape(-1)
+            self._lbs[num_joints] = torch.sparse_coo_tensor(torch.stack([rows, cols]), values,
+                                                            (N, num_joints * 4), check_invariants=True).coalesce()
+        return self._lbs[num_joints]
 
     @classmethod
     def on_faces(cls, vertices: np.ndarray, faces: np.ndarray, weights: np.ndarray, face: np.ndarray,
@@ -66,32 +80,35 @@ def joint_transforms(joints: torch.Tensor, parents: list[int], quaternions: torc
 def skin(points: SurfacePoints, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     """Posed points (T, N, 3) from skinning transforms R (T, J, 3, 3), t (T, J, 3).
 
-    The per-point blend of the joints' [R | t] is an ``embedding_bag`` (weighted sum of K rows of a (J, T*12)
-    table): about 20x faster than indexing on the CPU, backward included.
+    One sparse product, :meth:`SurfacePoints.lbs_matrix` (N, J*4) times the frames' [R | t] as (J*4, T*3): its
+    cost grows with the points' k joints, not with J. On the CPU, forward and backward, it takes about half the
+    time of blending each point's [R | t] first (an ``embedding_bag``) and applying that: 8.5 against 16.4 ms
+    for 4,800 points x 49 frames of 15 joints, 8.3 against 17.6 ms of 200.
     """
     T, J = R.shape[:2]
-    table = torch.cat([R, t.unsqueeze(-1)], dim=-1).permute(1, 0, 2, 3).reshape(J, T * 12)
-    A = F.embedding_bag(points.joint, table, per_sample_weights=points.weight, mode="sum")
-    A = A.reshape(-1, T, 3, 4)  # (N, T, 3, 4)
-    h = torch.cat([points.rest, torch.ones_like(points.rest[:, :1])], dim=1)  # homogeneous (N, 4)
-    return (A * h[:, None, None, :]).sum(-1).transpose(0, 1)
+    Rt = torch.cat([R, t.unsqueeze(-1)], dim=-1).permute(1, 3, 0, 2).reshape(J * 4, T * 3)
+    return torch.sparse.mm(points.lbs_matrix(J), Rt).reshape(-1, T, 3).transpose(0, 1)
 
 
 def pose_mesh(vertices: np.ndarray, weights: np.ndarray, joints: np.ndarray, parents, rotations: np.ndarray,
               root_translation: np.ndarray, chunk: int = 1 << 21) -> tuple[np.ndarray, np.ndarray]:
-    """Exact LBS of every vertex for every frame, without gradients, in runs of frames of at most ``chunk``
-    vertex-frames (the blend of all at once, (V, T, 3, 4) twice over, took 2.4 GB at 500k vertices x 50 frames).
+    """Exact LBS of every vertex for every frame, without gradients, in blocks of vertices whose skinning matrix
+    holds at most ``chunk`` entries, each posed in runs of frames of at most ``chunk`` vertex-frames: the memory
+    stays bounded at any mesh size (posing all at once took 2.4 GB at 500k vertices x 50 frames).
 
     vertices (V, 3), weights (V, J), joints (J, 3), rotations (T, J, 4) xyzw, root_translation (T, 3) ->
     (posed vertices (T, V, 3), posed joints (T, J, 3)) float32.
     """
-    pts = SurfacePoints.at_vertices(vertices, weights, np.arange(len(vertices)), k=max_influences(weights))
+    V, k = len(vertices), max_influences(weights)
+    block = max(1, chunk // (4 * max(k, 1)))
     with torch.no_grad():
         R, t, pj = joint_transforms(torch.as_tensor(joints, dtype=torch.float32), list(map(int, parents)),
                                     torch.as_tensor(rotations, dtype=torch.float32),
                                     torch.as_tensor(root_translation, dtype=torch.float32))
-        posed = np.empty((R.shape[0], len(vertices), 3), np.float32)
-        step = max(1, chunk // max(len(vertices), 1))
-        for a in range(0, R.shape[0], step):
-            posed[a:a + step] = skin(pts, R[a:a + step], t[a:a + step]).numpy()
+        posed = np.empty((R.shape[0], V, 3), np.float32)
+        for v in range(0, V, block):
+            pts = SurfacePoints.at_vertices(vertices, weights, np.arange(v, min(v + block, V)), k=k)
+            step = max(1, chunk // pts.count)
+            for a in range(0, R.shape[0], step):
+                posed[a:a + step, v:v + block] = skin(pts, R[a:a + step], t[a:a + step]).numpy()
         return posed, pj.numpy()

@@ -34,10 +34,33 @@ def test_topk_skinning_equals_dense_lbs(tube):
     tr = rng.normal(0, 0.1, (5, 3))
     ref, ref_j = pose_vertices(*map(_f64, (V, rig.weights, rig.joints)), rig.parents.tolist(), _f64(q), _f64(tr))
     assert max_influences(rig.weights) <= 4
-    for chunk in (1 << 21, 2 * len(V)):  # all frames at once, and two frames at a time (the last run one)
+    for chunk in (1 << 21, 2 * len(V)):  # all at once, and in blocks of vertices (the last block a short one)
         ours, ours_j = pose_mesh(V, rig.weights, rig.joints, rig.parents, q, tr, chunk=chunk)
         np.testing.assert_allclose(ours, ref.numpy(), atol=1e-5)
         np.testing.assert_allclose(ours_j, ref_j.numpy(), atol=1e-5)
+
+
+def test_skinning_gradients_equal_dense_lbs():
+    """The fit's gradients flow through the sparse product: against LBS with every joint's weight, dense."""
+    rng = np.random.default_rng(0)
+    T, J, N, K = 3, 7, 40, 3
+    w = rng.random((N, J)) * (rng.random((N, J)) < 0.4)
+    w[np.arange(N), rng.integers(0, J, N)] += 0.5  # every point follows a joint; at most K do per point here
+    w = np.where(np.argsort(np.argsort(-w, axis=1), axis=1) < K, w, 0.0)
+    w /= w.sum(axis=1, keepdims=True)
+    pts = SurfacePoints.at_vertices(rng.normal(size=(N, 3)), w, np.arange(N), k=K)
+    R = torch.as_tensor(rng.normal(size=(T, J, 3, 3)), dtype=torch.float32).requires_grad_(True)
+    t = torch.as_tensor(rng.normal(size=(T, J, 3)), dtype=torch.float32).requires_grad_(True)
+    probe = torch.as_tensor(rng.normal(size=(T, N, 3)), dtype=torch.float32)
+    (skin(pts, R, t) * probe).sum().backward()
+    ours = R.grad.clone(), t.grad.clone()
+    R.grad = t.grad = None
+    dense = torch.einsum("nj,tjab,nb->tna", torch.as_tensor(w, dtype=torch.float32), R, pts.rest) \
+        + torch.einsum("nj,tja->tna", torch.as_tensor(w, dtype=torch.float32), t)
+    (dense * probe).sum().backward()
+    np.testing.assert_allclose(skin(pts, R, t).detach().numpy(), dense.detach().numpy(), atol=1e-5)
+    np.testing.assert_allclose(ours[0].numpy(), R.grad.numpy(), atol=1e-5)
+    np.testing.assert_allclose(ours[1].numpy(), t.grad.numpy(), atol=1e-5)
 
 
 def test_barycentric_points_follow_their_face(tube):
