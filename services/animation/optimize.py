@@ -120,12 +120,11 @@ class Config:
     # 3.00 / 3.47 to 2.87 / 2.84 / 3.12, Horse 1.69 / 1.76 / 1.73 to 1.57 / 1.61 / 1.60; Fox 2.71 / 2.66 / 2.79 to
     # 2.79 / 2.79 / 3.18, Tuna 0.64 to 0.76 and Koi 0.42 to 0.55 with seed 2), IoU 0.971 both, for 1.04-1.17x the
     # time (side by side: the timing clip 58.0 to 60.5 s, the fish demo 59.0 to 64.4 s, the crocodile, whose fit
-    # keeps a turn and so runs the last stage twice, 73.7 to 86.1 s); 400: 1.486 / 1.473 / 1.529 % for 1.17x the
-    # timing clip's time of 300 (the Fox 2.84 / 2.76 / 2.96 without the cap: the iterations hurt it, not the cap).
-    # With the old skinning, on the same videos, 400 instead of 300 over seeds 0-4: 1.496 / 1.481 / 1.540 / 1.481 /
-    # 1.510 to 1.486 / 1.473 / 1.529 / 1.477 / 1.498 % (mean 1.502 to 1.493). With the sparse skinning
-    # (services.animation.deform.skin): 1.546 / 1.510 / 1.527 / 1.548 / 1.535 (mean 1.533) to 1.543 / 1.494 / 1.490
-    # / 1.543 / 1.530 (1.520). Lower on every seed both times, but for 1.2x the time that the sparse skinning saved
+    # keeps a turn and so runs the last stage twice, 73.7 to 86.1 s). 400 instead of 300, with the old skinning,
+    # seeds 0-4: 1.496 / 1.481 / 1.540 / 1.481 / 1.510 to 1.486 / 1.473 / 1.529 / 1.477 / 1.498 % (mean 1.502 to
+    # 1.493; the Fox 2.84 / 2.76 / 2.96 with seeds 0-2 without the cap: the iterations hurt it, not the cap), for
+    # 1.17x the timing clip's time; with the sparse skinning (services.animation.deform.skin): 1.546 / 1.510 /
+    # 1.527 / 1.548 / 1.535 (mean 1.533) to 1.543 / 1.494 / 1.490 / 1.543 / 1.530 (1.520). Lower on every seed both times, but for 1.2x the time that the sparse skinning saved
     # (the timing clip alone, old head against new: 57.7-60.3 against 47.5-47.8 s at 300, 59.9-63.7 against
     # 57.1-59.4 s at 400), so 300 stays. The sparse product's rounding (1e-6) changes the benchmark's rendered
     # videos by a few pixels a frame, and the Crab's noise-background masks and tracks with them (0.76-0.84 to

@@ -55,8 +55,8 @@ def test_skinning_gradients_equal_dense_lbs():
     (skin(pts, R, t) * probe).sum().backward()
     ours = R.grad.clone(), t.grad.clone()
     R.grad = t.grad = None
-    dense = torch.einsum("nj,tjab,nb->tna", torch.as_tensor(w, dtype=torch.float32), R, pts.rest) \
-        + torch.einsum("nj,tja->tna", torch.as_tensor(w, dtype=torch.float32), t)
+    w32 = torch.as_tensor(w, dtype=torch.float32)
+    dense = torch.einsum("nj,tjab,nb->tna", w32, R, pts.rest) + torch.einsum("nj,tja->tna", w32, t)
     (dense * probe).sum().backward()
     np.testing.assert_allclose(skin(pts, R, t).detach().numpy(), dense.detach().numpy(), atol=1e-5)
     np.testing.assert_allclose(ours[0].numpy(), R.grad.numpy(), atol=1e-5)
