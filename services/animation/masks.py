@@ -159,7 +159,7 @@ def static_masks(frames: np.ndarray, seed: np.ndarray, backward_flow: np.ndarray
     return out
 
 
-def _fill_holes(mask: np.ndarray, fraction: float = 0.05) -> np.ndarray:
+def fill_holes(mask: np.ndarray, fraction: float = 0.05) -> np.ndarray:
     """Fill the background components that do not touch the image border and are smaller than ``fraction`` of
     the mask's area: under the white rule, white or highlighted parts of the object (an eye, a belly) read as
     background, and their holes would put false edges inside the silhouette."""
@@ -187,7 +187,7 @@ def foreground_masks(frames: np.ndarray, seed: np.ndarray, *, method: str = "aut
     if method == "static":
         return static_masks(frames, seed, backward_flow, on_frame=on_frame), method
     if method == "white":
-        return np.stack([_fill_holes(_drop_specks(m)) for m in white_background(frames)]), method
+        return np.stack([fill_holes(_drop_specks(m)) for m in white_background(frames)]), method
     if method == "grabcut":
         return grabcut_masks(frames, seed, backward_flow, on_frame=on_frame), method
     raise ValueError(f"unknown mask method {method!r}")

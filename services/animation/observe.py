@@ -30,7 +30,7 @@ class ObserveConfig:
     joint_track_weight: float = 0.5  # the paper weighs joint tracks 1.5 against vertex tracks 3.0
     min_texture: float = 1e-3        # Shi-Tomasi score below which a vertex is not tracked
     fb_threshold: float = 1.0        # pixels at 512 on the long side
-    inset: float = 3.0               # pixels at 512: tracks stop this close to the mask's edge
+    inset: float = 3.0               # pixels at 512: tracks stop this close to the mask's outline
     flow_side: int = 256             # long side of the dense forward flow for the flow term
     seed: int = 0
 

@@ -85,3 +85,17 @@ def test_lk_tracks_follow_the_disc_and_stop_at_its_edge():
     assert valid[:, 0].all() and valid[:, 1].all()
     np.testing.assert_allclose(trk[-1, :2, 0], start[:2, 0] + 2 * (len(frames) - 1), atol=0.3)
     assert not valid[0, 2]  # starts closer than the inset to the mask's edge
+
+
+def test_tracks_go_on_over_a_small_hole_in_the_mask():
+    """A hole GrabCut cuts into the object (its own colours read as background) is no edge: a track on it goes on,
+    while the outline still stops the track that comes near it."""
+    frames, truth = _disc_clip()
+    holed = truth.copy()
+    yy, xx = np.mgrid[:128, :128]
+    for t, m in enumerate(holed):
+        m[(xx - 40 - 2 * t) ** 2 + (yy - 64) ** 2 < 4 ** 2] = False  # a hole at the disc's centre, moving with it
+    start = np.array([[40.0, 64.0], [58.0, 64.0]], np.float32)  # on the hole; 4 px from the outline
+    trk, valid = tracks.track(frames, start, list(holed), inset=6.0)
+    assert valid[:, 0].all() and not valid[0, 1]
+    np.testing.assert_allclose(trk[-1, 0, 0], 40.0 + 2 * (len(frames) - 1), atol=0.3)
