@@ -124,11 +124,12 @@ class Config:
     # seeds 0-4: 1.496 / 1.481 / 1.540 / 1.481 / 1.510 to 1.486 / 1.473 / 1.529 / 1.477 / 1.498 % (mean 1.502 to
     # 1.493; the Fox 2.84 / 2.76 / 2.96 with seeds 0-2 without the cap: the iterations hurt it, not the cap), for
     # 1.17x the timing clip's time; with the sparse skinning (services.animation.deform.skin): 1.546 / 1.510 /
-    # 1.527 / 1.548 / 1.535 (mean 1.533) to 1.543 / 1.494 / 1.490 / 1.543 / 1.530 (1.520). Lower on every seed both times, but for 1.2x the time that the sparse skinning saved
-    # (the timing clip alone, old head against new: 57.7-60.3 against 47.5-47.8 s at 300, 59.9-63.7 against
-    # 57.1-59.4 s at 400), so 300 stays. The sparse product's rounding (1e-6) changes the benchmark's rendered
-    # videos by a few pixels a frame, and the Crab's noise-background masks and tracks with them (0.76-0.84 to
-    # 0.88-1.05 %): unpaired figures move by more than 300 to 400 moves them
+    # 1.527 / 1.548 / 1.535 (mean 1.533) to 1.543 / 1.494 / 1.490 / 1.543 / 1.530 (1.520). Lower on every seed
+    # both times, but for 1.2x the time that the sparse skinning saved (the timing clip alone, old head against
+    # new: 57.7-60.3 against 47.5-47.8 s at 300, 59.9-63.7 against 57.1-59.4 s at 400), so 300 stays. The sparse
+    # product's rounding (1e-6) changes the benchmark's rendered videos by a few pixels a frame, and the Crab's
+    # noise-background masks and tracks with them (0.76-0.84 to 0.88-1.05 %): unpaired figures move by more than
+    # 300 to 400 moves them
     stages: tuple[Stage, ...] = (Stage(64, 1200, 60, 3e-2, priors=0.1), Stage(128, 2400, 100, 1e-2, priors=0.3),
                                  Stage(256, 4800, 300, 5e-3, priors=0.1))
     weights: Weights = field(default_factory=Weights)
