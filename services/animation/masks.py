@@ -162,7 +162,8 @@ def static_masks(frames: np.ndarray, seed: np.ndarray, backward_flow: np.ndarray
 def fill_holes(mask: np.ndarray, fraction: float = 0.05) -> np.ndarray:
     """Fill the background components that do not touch the image border and are smaller than ``fraction`` of
     the mask's area: under the white rule, white or highlighted parts of the object (an eye, a belly) read as
-    background, and their holes would put false edges inside the silhouette."""
+    background, and their holes would put false edges inside the silhouette. The tracks' edge test measures from
+    this outline under every method (:func:`services.animation.tracks.inner_distance`)."""
     n, labels, stats, _ = cv2.connectedComponentsWithStats((~mask).astype(np.uint8), connectivity=4)
     border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
     small = stats[:, cv2.CC_STAT_AREA] < fraction * mask.sum()

@@ -5,9 +5,9 @@ A track is dropped for good at the first frame where LK fails either way, where 
 levels on average (LK can agree with itself both ways on a wrong match), or where the point leaves the image or
 comes closer than ``inset`` pixels to the outline of the foreground mask: LK windows that straddle the edge see
 the background too, and such tracks lag behind the object (on synthetic clips they drift three times as far as
-tracks 8 pixels inside). The outline leaves out the mask's small enclosed holes (:func:`masks.fill_holes`): they
-are as often parts of the object that look like the background (white teeth that GrabCut reads as background):
-without them, 145 of the benchmark crab's 174 tracks last its clip, where 21 did.
+tracks 8 pixels inside). The outline leaves out the mask's small enclosed holes (:func:`masks.fill_holes`), which
+are as often parts of the object that look like the background, such as white teeth that GrabCut reads as
+background. Measured from the outline, 145 of the benchmark crab's 174 tracks last its clip, where 21 did.
 """
 from __future__ import annotations
 

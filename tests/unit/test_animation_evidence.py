@@ -88,8 +88,8 @@ def test_lk_tracks_follow_the_disc_and_stop_at_its_edge():
 
 
 def test_tracks_go_on_over_a_small_hole_in_the_mask():
-    """A hole GrabCut cuts into the object (its own colours read as background) is no edge: a track on it goes on,
-    while the outline still stops the track that comes near it."""
+    """A hole GrabCut cuts into the object (its own colours read as background) is no edge: a track on it goes on
+    and follows the disc, while a track that starts 4 px from the outline is still not taken."""
     frames, truth = _disc_clip()
     holed = truth.copy()
     yy, xx = np.mgrid[:128, :128]
