@@ -23,12 +23,17 @@ def cauchy(residual: torch.Tensor, scale: float) -> torch.Tensor:
 
 
 def track_term(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, weight: torch.Tensor | None = None,
-               eps: float = 1.0, *, robust: float | None = None, per_frame: bool = False) -> torch.Tensor:
+               eps: float = 1.0, *, robust: float | None = None, per_frame: bool = False,
+               metric: torch.Tensor | None = None) -> torch.Tensor:
     """pred, target (T, N, 2) pixels; valid (T, N) bool; weight (N,) or None -> () weighted mean Charbonnier
     distance over the valid entries (with ``robust``, the :func:`cauchy` penalty at that scale instead);
-    ``per_frame``: (T,) each frame's share times T, whose mean is that value."""
+    ``per_frame``: (T,) each frame's share times T, whose mean is that value; ``metric`` (T, N, 2, 2) or None:
+    each residual r is measured as metric @ r."""
     w = valid.to(pred.dtype) if weight is None else valid.to(pred.dtype) * weight
-    cost = (charbonnier(pred - target, eps) if robust is None else cauchy(pred - target, robust)) * w
+    r = pred - target
+    if metric is not None:
+        r = torch.einsum("tnij,tnj->tni", metric, r)
+    cost = (charbonnier(r, eps) if robust is None else cauchy(r, robust)) * w
     if per_frame:
         return cost.sum(dim=1) * (pred.shape[0] / w.sum().clamp_min(1e-6))
     return cost.sum() / w.sum().clamp_min(1e-6)

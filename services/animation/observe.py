@@ -31,6 +31,7 @@ class ObserveConfig:
     min_texture: float = 1e-3        # Shi-Tomasi score below which a vertex is not tracked
     fb_threshold: float = 1.0        # pixels at 512 on the long side
     inset: float = 3.0               # pixels at 512: tracks stop this close to the mask's outline
+    aperture_floor: float = 0.3      # least weight of a track along an edge (tracks.aperture_metric; 1: none)
     flow_side: int = 256             # long side of the dense forward flow for the flow term
     seed: int = 0
 
@@ -102,7 +103,8 @@ def observe(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, weights
         size = (max(1, round(W * scale)), max(1, round(H * scale)))
         small = np.stack([cv2.resize(f, size, interpolation=cv2.INTER_AREA) for f in frames])
         flow = flow_mod.dense_flow(small, on_frame=at(1.0, 1.0, T - 1))
-    obs = Observations(camera, trk, valid, tw, masks, flow, frames=frames)
+    metric = tracks.aperture_metric(frames, trk, floor=config.aperture_floor)
+    obs = Observations(camera, trk, valid, tw, masks, flow, frames=frames, track_metric=metric)
     info = {"mask_method": method, "vertex_tracks": int(len(chosen)), "joint_tracks": int(len(anchored)),
             "tracks_alive_at_end": float(valid[-1].mean()) if len(valid[-1]) else 0.0}
     return obs, points, info

@@ -61,13 +61,15 @@ class Cancelled(RuntimeError):
 @dataclass(frozen=True)
 class Stage:
     """``mask_side`` long side of the masks in pixels; ``samples`` silhouette samples used; ``iterations``;
-    ``lr`` peak learning rate; ``priors`` scales the temporal priors' weights (smooth, coherence, root)."""
+    ``lr`` peak learning rate; ``priors`` scales the temporal priors' weights (smooth, coherence, root);
+    ``aperture``: measure the tracks with the observations' ``track_metric`` (otherwise in plain pixels)."""
 
     mask_side: int
     samples: int
     iterations: int
     lr: float
     priors: float = 1.0
+    aperture: bool = False
 
 
 @dataclass(frozen=True)
@@ -129,9 +131,14 @@ class Config:
     # new: 57.7-60.3 against 47.5-47.8 s at 300, 59.9-63.7 against 57.1-59.4 s at 400), so 300 stays. The sparse
     # product's rounding (1e-6) changes the benchmark's rendered videos by a few pixels a frame, and the Crab's
     # noise-background masks and tracks with them (0.76-0.84 to 0.88-1.05 %): unpaired figures move by more than
-    # 300 to 400 moves them
+    # 300 to 400 moves them. The last stage measures the tracks along edges at 0.3 (``aperture``,
+    # services.animation.tracks.aperture_metric), seeds 0-4: 1.510 / 1.466 / 1.504 / 1.513 / 1.496 to 1.586 /
+    # 1.389 / 1.420 / 1.468 / 1.424 % (mean 1.498 to 1.457; Fox 2.81 to 2.29, Horse 1.67 to 1.52, Tuna 0.76 to
+    # 0.82; Enemy_Flying 2.91 to 3.19, its forearm's turn lost with seed 0: 3.00 to 4.26), IoU 0.971 to 0.972. In
+    # every stage: mean 1.524 (Fox 2.16, Character 3.02 to 3.74: the first frames' tracks, along edges too, hold the
+    # start of its fall); floor 0.5 or a 21-px block there, seeds 0-2: the Character 4.01 and 3.63
     stages: tuple[Stage, ...] = (Stage(64, 1200, 60, 3e-2, priors=0.1), Stage(128, 2400, 100, 1e-2, priors=0.3),
-                                 Stage(256, 4800, 300, 5e-3, priors=0.1))
+                                 Stage(256, 4800, 300, 5e-3, priors=0.1, aperture=True))
     weights: Weights = field(default_factory=Weights)
     # the same AdamW first steps: warmed up over 20 steps instead of 10, 9-clip bench, seeds 0 / 1 / 2: 1.89 / 1.88 /
     # 1.90 to 1.81 / 1.90 / 1.88 % joint error (Enemy_Flying 4.44 / 4.44 / 4.17 to 4.19 / 4.11 / 4.09, Tuna 0.56 /
@@ -232,7 +239,9 @@ class Observations:
     bool, ``track_weight`` (N,) per-track weight; ``masks`` (T, H, W) bool at any resolution with the camera's
     aspect ratio; ``flow`` (T-1, H', W', 2) forward flow in pixels at its own resolution, or None; ``depth``
     (T, H'', W'') disparity (1 / depth, up to a per-frame scale and shift) at its own resolution, or None;
-    ``frames`` (T, H, W, 3) uint8 RGB at the camera's resolution for the colour term, or None."""
+    ``frames`` (T, H, W, 3) uint8 RGB at the camera's resolution for the colour term, or None; ``track_metric``
+    (T, N, 2, 2) each track entry's residual metric (:func:`services.animation.tracks.aperture_metric`), or None
+    (the identity)."""
 
     camera: Camera
     tracks: np.ndarray
@@ -242,6 +251,7 @@ class Observations:
     flow: np.ndarray | None = None
     depth: np.ndarray | None = None
     frames: np.ndarray | None = None
+    track_metric: np.ndarray | None = None
 
 
 def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, track_points: SurfacePoints,
@@ -286,7 +296,8 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
     def image_terms(view: _View, uv_s, uv_t, pairs, per_frame: bool = False) -> dict[str, torch.Tensor]:
         """uv_s (T, N, 2) the samples at the view's resolution, uv_t (T, M, 2) the tracked points in reference
         pixels -> the track and silhouette terms, () or (T,) with ``per_frame``."""
-        return {"track": losses.track_term(uv_t, tracks, valid, tw, robust=config.track_scale, per_frame=per_frame),
+        return {"track": losses.track_term(uv_t, tracks, valid, tw, robust=config.track_scale, per_frame=per_frame,
+                                           metric=view.track_metric),
                 "outside": outside_term(uv_s, view.target, view.density, per_frame=per_frame) * view.sil_scale,
                 "coverage": coverage_term(uv_s, pairs, view.radius, per_frame=per_frame) * view.sil_scale}
 
@@ -553,7 +564,8 @@ class _View:
     """One stage's view of the masks: the camera at the masks' ``target`` resolution, the ``samples`` it uses,
     their density on the rest pose (per square pixel), the coverage radius, and pixels to reference pixels; with
     video frames, their chromaticity ``colour`` (T, 3, h, w) at the masks' resolution, and ``sample_colour``
-    (N, 3) the samples' own, read off frame 0 where the rest pose shows them (``colour_known`` (N,) bool)."""
+    (N, 3) the samples' own, read off frame 0 where the rest pose shows them (``colour_known`` (N,) bool);
+    ``track_metric`` (T, N, 2, 2) the tracks' residual metric at a stage with ``aperture``, or None."""
 
     camera: Camera
     target: MaskTarget
@@ -564,6 +576,7 @@ class _View:
     colour: torch.Tensor | None = None
     sample_colour: torch.Tensor | None = None
     colour_known: torch.Tensor | None = None
+    track_metric: torch.Tensor | None = None
 
 
 def _view(jt: torch.Tensor, parents: list[int], rest: torch.Tensor, samples: SurfacePoints, obs: Observations,
@@ -580,6 +593,8 @@ def _view(jt: torch.Tensor, parents: list[int], rest: torch.Tensor, samples: Sur
         uv0, z0 = scam.project(skin(sub, R0, t0))
         density = sample_density(uv0[0], target)
     view = _View(scam, target, sub, density, max(0.5, 0.75 / math.sqrt(density)), REFERENCE / max(target.size))
+    if stage.aperture and obs.track_metric is not None:
+        view.track_metric = torch.as_tensor(obs.track_metric, dtype=torch.float32)
     if colour:
         small = np.stack([cv2.resize(f, target.size, interpolation=cv2.INTER_AREA) for f in obs.frames])
         view.colour = losses.chromaticity(torch.as_tensor(small, dtype=torch.float32).permute(0, 3, 1, 2) / 255.0)

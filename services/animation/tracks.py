@@ -60,11 +60,39 @@ def track(frames: np.ndarray, start: np.ndarray, masks=None, *, fb_threshold: fl
 
 def trackability(frame: np.ndarray, points: np.ndarray, block: int = 7) -> np.ndarray:
     """Shi-Tomasi score (smaller eigenvalue of the structure tensor) at points (N, 2) of frame (H, W, 3) -> (N,)."""
-    score = cv2.cornerMinEigenVal(cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY), block)
-    H, W = score.shape
-    x = np.clip(np.round(points[:, 0]).astype(int), 0, W - 1)
-    y = np.clip(np.round(points[:, 1]).astype(int), 0, H - 1)
-    return score[y, x]
+    return value_at(cv2.cornerMinEigenVal(cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY), block), points)
+
+
+def aperture_metric(frames: np.ndarray, points: np.ndarray, block: int = 7, floor: float = 0.3) -> np.ndarray:
+    """frames (T, H, W, 3) uint8 RGB, points (T, N, 2) pixels -> (T, N, 2, 2) float32 M: a track residual r is
+    measured as M r, in full across the image's strongest gradient at the point (the structure tensor's first
+    eigenvector over ``block`` pixels) and scaled by sqrt(l2 / l1), the eigenvalues' ratio, but not below ``floor``,
+    along the other (``floor`` 1: the identity).
+
+    LK pins a point on an edge only across it (the aperture problem). On the benchmark fox, the tracks' errors
+    against the true projections were 3.6 px along the weaker direction and 1.3 px along the stronger one, and
+    5.3 against 1.6 px where l2 / l1 < 0.05: the floor, 0.3, is about their ratio there.
+    """
+    T, N = points.shape[:2]
+    out = np.empty((T, N, 2, 2), np.float32)
+    for t in range(T):
+        e = cv2.cornerEigenValsAndVecs(cv2.cvtColor(frames[t], cv2.COLOR_RGB2GRAY), block, 3)
+        e = value_at(e, points[t])  # (N, 6): l1 >= l2, then the eigenvectors of l1 and of l2
+        flat = e[:, 0] <= 1e-12  # no gradient in the block, no direction to prefer: the identity
+        e[flat] = (1.0, 1.0, 1.0, 0.0, 0.0, 1.0)
+        ratio = np.clip(e[:, 1] / np.maximum(e[:, 0], 1e-12), 0.0, 1.0)
+        s = np.maximum(np.sqrt(ratio), floor)[:, None, None]
+        strong, weak = e[:, 2:4], e[:, 4:6]
+        out[t] = strong[:, :, None] * strong[:, None, :] + s * weak[:, :, None] * weak[:, None, :]
+    return out
+
+
+def value_at(image: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """image (H, W, ...) at the nearest pixels to points p (N, 2) -> (N, ...)."""
+    H, W = image.shape[:2]
+    x = np.clip(np.round(p[:, 0]).astype(int), 0, W - 1)
+    y = np.clip(np.round(p[:, 1]).astype(int), 0, H - 1)
+    return image[y, x]
 
 
 def _inside(p: np.ndarray, W: int, H: int) -> np.ndarray:
@@ -75,11 +103,3 @@ def inner_distance(mask: np.ndarray) -> np.ndarray:
     """(H, W) bool -> (H, W) float32 signed distance to the mask's outline in pixels, positive inside."""
     m = fill_holes(mask.astype(bool)).astype(np.uint8)
     return cv2.distanceTransform(m, cv2.DIST_L2, 3) - cv2.distanceTransform(1 - m, cv2.DIST_L2, 3)
-
-
-def value_at(image: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """image (H, W) at the nearest pixels to points p (N, 2) -> (N,)."""
-    H, W = image.shape
-    x = np.clip(np.round(p[:, 0]).astype(int), 0, W - 1)
-    y = np.clip(np.round(p[:, 1]).astype(int), 0, H - 1)
-    return image[y, x]

@@ -99,3 +99,21 @@ def test_tracks_go_on_over_a_small_hole_in_the_mask():
     trk, valid = tracks.track(frames, start, list(holed), inset=6.0)
     assert valid[:, 0].all() and not valid[0, 1]
     np.testing.assert_allclose(trk[-1, 0, 0], 40.0 + 2 * (len(frames) - 1), atol=0.3)
+
+
+def test_a_track_on_an_edge_counts_along_the_edge_at_the_floor():
+    """The aperture metric: on a straight edge a residual along the edge, which LK cannot see, is scaled by the
+    floor and one across it kept; at a corner both directions count nearly in full, and where the image has no
+    gradient, or with floor 1, the metric is the identity."""
+    frame = np.full((64, 64, 3), 40, np.uint8)
+    frame[:, 32:] = 200  # a vertical edge
+    frame[40:, 32:] = 40  # ending in a corner at (32, 40)
+    points = np.array([[[32.0, 12.0], [32.0, 40.0], [8.0, 8.0]]], np.float32)  # on the edge, the corner, flat
+    M = tracks.aperture_metric(frame[None], points, floor=0.3)[0]
+    across, along = np.array([1.0, 0.0]), np.array([0.0, 1.0])
+    assert np.linalg.norm(M[0] @ across) == pytest.approx(1.0, abs=1e-3)
+    assert np.linalg.norm(M[0] @ along) == pytest.approx(0.3, abs=1e-3)
+    assert min(np.linalg.norm(M[1] @ across), np.linalg.norm(M[1] @ along)) > 0.5
+    np.testing.assert_allclose(M[2], np.eye(2), atol=1e-6)
+    np.testing.assert_allclose(tracks.aperture_metric(frame[None], points, floor=1.0)[0], np.eye(2)[None].repeat(3, 0),
+                               atol=1e-5)

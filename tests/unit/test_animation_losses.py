@@ -133,6 +133,16 @@ def test_a_track_far_off_pulls_the_fit_less_than_one_near_it():
         losses.track_term(r[None].detach(), tracks, valid))
 
 
+def test_a_track_metric_measures_each_residual_in_its_own_frame():
+    """track_term with a metric: a residual along an edge (metric 0.3 there) costs what 0.3 of it costs plainly."""
+    pred = torch.tensor([[[0.0, 3.0], [4.0, 0.0]]])
+    tracks, valid = torch.zeros(1, 2, 2), torch.ones(1, 2, dtype=torch.bool)
+    metric = torch.tensor([[[1.0, 0.0], [0.0, 0.3]]]).expand(1, 2, 2, 2)
+    scaled = torch.tensor([[[0.0, 0.9], [4.0, 0.0]]])
+    assert torch.isclose(losses.track_term(pred, tracks, valid, robust=3.0, metric=metric),
+                         losses.track_term(scaled, tracks, valid, robust=3.0))
+
+
 def test_stitching_finds_the_cheapest_sequence_of_starts():
     """Each frame comes from the start that fits it best unless switching between starts costs more."""
     unary = torch.tensor([[0.0, 0.0, 0.0, 1.0, 1.0, 0.0],
