@@ -561,7 +561,7 @@ class _Progress:
 
 @dataclass
 class _View:
-    """One stage's view of the masks: the camera at the masks' ``target`` resolution, the ``samples`` it uses,
+    """One stage's view of the evidence: the camera at the masks' ``target`` resolution, the ``samples`` it uses,
     their density on the rest pose (per square pixel), the coverage radius, and pixels to reference pixels; with
     video frames, their chromaticity ``colour`` (T, 3, h, w) at the masks' resolution, and ``sample_colour``
     (N, 3) the samples' own, read off frame 0 where the rest pose shows them (``colour_known`` (N,) bool);

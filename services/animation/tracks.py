@@ -80,7 +80,7 @@ def aperture_metric(frames: np.ndarray, points: np.ndarray, block: int = 7, floo
         e = value_at(e, points[t])  # (N, 6): l1 >= l2, then the eigenvectors of l1 and of l2
         flat = e[:, 0] <= 1e-12  # no gradient in the block, no direction to prefer: the identity
         e[flat] = (1.0, 1.0, 1.0, 0.0, 0.0, 1.0)
-        ratio = np.clip(e[:, 1] / np.maximum(e[:, 0], 1e-12), 0.0, 1.0)
+        ratio = np.clip(e[:, 1] / e[:, 0], 0.0, 1.0)  # l1 > 1e-12 now; l2 may round below 0
         s = np.maximum(np.sqrt(ratio), floor)[:, None, None]
         strong, weak = e[:, 2:4], e[:, 4:6]
         out[t] = strong[:, :, None] * strong[:, None, :] + s * weak[:, :, None] * weak[:, None, :]
