@@ -133,7 +133,8 @@ def _animate(mesh, rig: Rig, video_path, camera: str, fps: float, max_seconds: f
     obs, track_points, evidence = observe(frames, V, faces, weights, joints, cam, config.observe, k,
                                           tick=lambda f: tick(5.0 + 10.0 * f), source=clip.source_frames,
                                           source_index=clip.source_index,
-                                          with_flow=config.optimize.weights.flow > 0)
+                                          with_flow=config.optimize.weights.flow > 0,
+                                          with_metric=any(s.aperture for s in config.optimize.stages))
     t0 = lap("evidence", t0)
     if depth is not None:
         obs.depth = np.asarray(depth(frames, on_frame=lambda t: tick(15.0)), dtype=np.float32)

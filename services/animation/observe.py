@@ -39,13 +39,14 @@ class ObserveConfig:
 def observe(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, weights: np.ndarray, joints: np.ndarray,
             camera: Camera, config: ObserveConfig = ObserveConfig(), k: int = 4,
             tick: Callable[[float], None] | None = None, source: np.ndarray | None = None,
-            source_index: np.ndarray | None = None, with_flow: bool = False
+            source_index: np.ndarray | None = None, with_flow: bool = False, with_metric: bool = False
             ) -> tuple[Observations, SurfacePoints, dict]:
     """frames (T, H, W, 3) uint8 RGB at the camera's resolution; mesh and rig in the camera's world frame;
     ``tick(fraction done)`` is called after every frame of each per-frame step. With ``source`` (S, H, W, 3), the
     video at its own rate, and ``source_index`` (T,) the source frame of each frame, points are tracked through
     every source frame (smaller steps for LK) and sampled at the frames. ``with_flow``: also compute the dense
-    forward flow (at ``config.flow_side``) for the optimiser's flow term.
+    forward flow (at ``config.flow_side``) for the optimiser's flow term; ``with_metric``: also measure each track
+    entry's aperture metric (:func:`tracks.aperture_metric`) for the optimiser's stages that use it.
 
     Returns (observations, the tracked surface points, info with the mask method and track counts).
     """
@@ -103,7 +104,7 @@ def observe(frames: np.ndarray, vertices: np.ndarray, faces: np.ndarray, weights
         size = (max(1, round(W * scale)), max(1, round(H * scale)))
         small = np.stack([cv2.resize(f, size, interpolation=cv2.INTER_AREA) for f in frames])
         flow = flow_mod.dense_flow(small, on_frame=at(1.0, 1.0, T - 1))
-    metric = tracks.aperture_metric(frames, trk, floor=config.aperture_floor)
+    metric = tracks.aperture_metric(frames, trk, floor=config.aperture_floor) if with_metric else None
     obs = Observations(camera, trk, valid, tw, masks, flow, frames=frames, track_metric=metric)
     info = {"mask_method": method, "vertex_tracks": int(len(chosen)), "joint_tracks": int(len(anchored)),
             "tracks_alive_at_end": float(valid[-1].mean()) if len(valid[-1]) else 0.0}

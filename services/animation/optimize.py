@@ -218,9 +218,13 @@ class Config:
     # 0-4: 1.496 / 1.481 / 1.540 / 1.481 / 1.677 to 1.496 / 1.481 / 1.540 / 1.481 / 1.510 % joint error (mean
     # 1.535 to 1.502): with seed 4 the Enemy_Flying's forearm turn ends the rerun 0.26 % higher, is kept, and wins
     # at the end (4.14 to 2.63 %); the other turns it lets through (the Fox's, the Tuna's, the Shark's) fail the
-    # check and change nothing. 0.01, on the fits with a turn 0.5-1 % higher: only the Shark with seed 4 moves
-    # (0.81 to 0.79 %, its turned fit losing at the end)
-    flip_tie: float = 0.005
+    # check and change nothing. 0.01 against 0.005 (with the aperture metric, seeds 0-4): 1.585 / 1.389 / 1.420 /
+    # 1.468 / 1.424 to 1.444 / 1.399 / 1.420 / 1.468 / 1.424 % (mean 1.457 to 1.431): with seed 0 the forearm's
+    # turn ends the rerun 0.50 % higher and wins at the end (4.26 to 2.99 %); with seed 1 a second turn is kept
+    # (2.86 to 2.95 %). The other turns it lets through (the Shark's, the Tuna's) lose at the end and change
+    # nothing, and one more clip of 45 runs the later stages twice. 0.025: mean 1.430 (the Fox 2.22 to 2.16 with
+    # seed 2), but it lets the timing clip's 2.3 % turn through
+    flip_tie: float = 0.01
     # mask-edge pixels kept per frame (a seeded subset) at the reference side; a stage's smaller masks keep fewer
     # in proportion to their side, about as many per working pixel of edge (1,000 at 64 px, where 4,000 made the
     # first stage's coverage assignment its costliest step). Alone, seeds 0 / 1 / 2 on the 9-clip bench: 1.542 /
