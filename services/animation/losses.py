@@ -122,6 +122,11 @@ def translation_acceleration(x: torch.Tensor) -> torch.Tensor:
     return (x[2:] - 2.0 * x[1:-1] + x[:-2]).pow(2).sum(-1).mean()
 
 
+def offset_along(x: torch.Tensor, axis: torch.Tensor) -> torch.Tensor:
+    """x (T, 3) translations, axis (3,) unit -> () mean |x . axis|: how far, on average, they move along it."""
+    return (x @ axis).abs().mean()
+
+
 def depth_term(pred: torch.Tensor, measured: torch.Tensor, valid: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
     """Agreement of the fitted disparity of surface points with a monocular depth model's, which is known only up
     to a scale and shift that change from frame to frame.

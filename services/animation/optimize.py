@@ -9,7 +9,8 @@ samples' own colour in the first frame (in chromaticity, which shading changes l
 the paper's RGB term, and the one cue inside the silhouette once the point tracks are lost, which on flat-coloured
 assets is within a few frames), optionally optical flow at the points the current estimate shows (off by default:
 it did not help on the benchmark), where the user gives a monocular depth model the agreement of the visible
-samples' disparity with it, and the paper's temporal priors.
+samples' disparity with it, the paper's temporal priors, and a pull of the root translation's part along the
+viewing axis towards the rest pose's, the one unknown that a single view pins least.
 The schedule follows the paper (AdamW, linear warm-up then linear decay, gradient clipping at 1, best-state reset)
 and adds coarse-to-fine stages: few samples on small masks first, then more on larger ones.
 A turn out of the image plane changes the silhouette only to second order at the rest pose, so a fit started
@@ -95,6 +96,14 @@ class Weights:
     # 4.45, Horse 1.82 to 1.72, Character 3.88 to 3.70), jitter 1.29 to 1.21; alone, without that: 2.04 to 2.01 %
     # (seed 0) and 2.28 to 2.27 % (seed 1), jitter 1.32 to 1.21
     root_acceleration: float = 30.0
+    # on the root translation's part along the camera's viewing axis (normalised units, mean |.| over frames),
+    # which one view pins least. Without it the Character's root, which stays put, drifted up to 6.6 % of the
+    # diagonal along that axis (seed 0; with the root held at rest instead: 2.95 to 2.28 % joint error). 9-clip
+    # bench, seeds 0-4, against none: 1.444 / 1.399 / 1.420 / 1.468 / 1.424 to 1.228 / 1.160 / 1.183 / 1.194 /
+    # 1.196 % (mean 1.431 to 1.192; Character 3.02 to 2.39, Enemy_Flying 2.95 to 2.47, Horse 1.52 to 1.27, Fox
+    # 2.29 to 2.12, Crab 0.67 to 0.51; the fish, whose roots lunge, as well: Koi 0.43 to 0.33, Tuna 0.82 to 0.70,
+    # its seed 0 the one fit of 45 worse, 0.64 to 0.73), IoU 0.972 both. 10: the Character 3.77 with seed 0
+    root_depth: float = 30.0
 
 
 @dataclass(frozen=True)
@@ -291,6 +300,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
     use_colour = obs.frames is not None and w.colour > 0
     if use_depth:
         disparity = torch.as_tensor(obs.depth, dtype=torch.float32).unsqueeze(1)  # (T, 1, h, w)
+    view_axis = torch.as_tensor(cam.rotation[2], dtype=torch.float32)  # the camera's, in its world frame
     rest = torch.zeros(T, J, 4)
     rest[..., 3] = 1.0
 
@@ -314,12 +324,13 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
         return {"rotation": losses.rotation_smoothness(qf[:, 1:]) + 10.0 * losses.rotation_acceleration(qf[:, 1:]),
                 "coherence": losses.coherence(qf, parents),
                 "root": losses.translation_smoothness(tf) + losses.rotation_smoothness(qf[:, 0]),
-                "root_acceleration": losses.translation_acceleration(tf)}
+                "root_acceleration": losses.translation_acceleration(tf),
+                "root_depth": losses.offset_along(tf, view_axis)}
 
     def prior_cost(terms: dict[str, torch.Tensor]) -> torch.Tensor:
         """The weighted sum of :func:`prior_terms`' terms."""
         return (w.smooth * terms["rotation"] + w.coherence * terms["coherence"] + w.root * terms["root"]
-                + w.root_acceleration * terms["root_acceleration"])
+                + w.root_acceleration * terms["root_acceleration"] + w.root_depth * terms["root_depth"])
 
     def transitions(fits: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
         """S fits (quaternions (T, J, 4), translation (T, 3)) -> (S, S, T-1): the priors' cost of frame t of fit

@@ -115,6 +115,9 @@ def test_temporal_priors():
     jump[2, 0] = 0.3  # a root that stays put but for one frame: accelerations 0.3, -0.6, 0.3 over 3 triples
     assert abs(float(losses.translation_acceleration(jump)) - (0.09 + 0.36 + 0.09) / 3) < 1e-6
     assert float(losses.translation_acceleration(jump[:2])) == 0.0
+    view = torch.tensor([0.0, 0.6, 0.8])  # a root moving across the view costs nothing, along it its distance
+    assert abs(float(losses.offset_along(glide * torch.tensor([1.0, 0.0, 0.0]), view))) < 1e-10
+    assert abs(float(losses.offset_along(torch.tensor([[0.0, 0.0, 0.0], [0.0, -0.3, -0.4]]), view)) - 0.25) < 1e-6
     x = torch.as_tensor(rng.normal(size=(3, 2)), dtype=torch.float32)
     assert float(losses.charbonnier(torch.zeros(3, 2), 1.0).abs().max()) == 0.0
     assert torch.all(losses.charbonnier(x, 1.0) <= x.norm(dim=-1))

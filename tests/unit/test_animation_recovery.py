@@ -38,8 +38,8 @@ def test_recovers_a_known_motion(background, flow):
     config = replace(SMALL, optimize=replace(SMALL.optimize, weights=Weights(flow=flow)))
     r = run_case(tube_case(seconds=2.0, background=background), size=256, config=config)
     assert r["frames"] == 20 and r["mask_method"] == ("white" if background == "white" else "static")
-    assert r["joint_error_pct"] < 3.5  # measured 0.9 (white) and 2.1 (noise) % of the bbox diagonal
-    assert r["iou"] > 0.94 and r["iou_min"] > 0.9  # measured 0.965 / 0.958 means
+    assert r["joint_error_pct"] < 3.5  # measured 0.6 (white) and 0.9 (noise) % of the bbox diagonal
+    assert r["iou"] > 0.94 and r["iou_min"] > 0.9  # measured 0.978 / 0.961 means
     assert r["jitter_ratio"] < 3.0
 
 
@@ -53,8 +53,8 @@ def test_turned_starts_recover_a_turn_out_of_the_image_plane():
     for starts in (((),), Config().starts):
         config = replace(SMALL, optimize=replace(SMALL.optimize, starts=starts))
         errors[len(starts)] = run_case(case, size=256, config=config)["joint_error_pct"]
-    assert errors[1] > 15.0  # measured 27.4 % of the bbox diagonal from the rest pose alone
-    assert errors[3] < 6.0  # and 4.6 % with the turned starts
+    assert errors[1] > 8.0  # measured 13.2 % of the bbox diagonal from the rest pose alone (IoU 0.91)
+    assert errors[3] < 3.0  # and 0.45 % with the turned starts
 
 
 def test_a_bone_bent_towards_the_camera_is_found_on_that_side():
@@ -68,8 +68,8 @@ def test_a_bone_bent_towards_the_camera_is_found_on_that_side():
     for flips in (0, Config().flips):
         config = replace(SMALL, optimize=replace(SMALL.optimize, flips=flips))
         errors[flips] = run_case(case, size=256, config=config)["joint_error_pct"]
-    assert errors[0] > 5.0  # measured 9.2 % of the bbox diagonal without the turns
-    assert errors[Config().flips] < 3.0  # and 1.3 % with them
+    assert errors[0] > 5.0  # measured 8.8 % of the bbox diagonal without the turns
+    assert errors[Config().flips] < 3.0  # and 1.0 % with them
 
 
 def test_a_fit_given_the_true_motion_as_a_start_keeps_it(tmp_path):
@@ -81,7 +81,7 @@ def test_a_fit_given_the_true_motion_as_a_start_keeps_it(tmp_path):
     config = replace(SMALL, optimize=replace(SMALL.optimize, starts=((),)))
     r = run_case(case, size=256, config=config, true_start=True)
     assert r["fit_start"] != 0  # the true motion (start 1) or a stitch from it, not the rest pose's fit
-    assert r["joint_error_pct"] < 6.0  # measured 2.9 %, against 28.2 % from the rest pose alone
+    assert r["joint_error_pct"] < 6.0  # measured 0.5 %, against 13.2 % from the rest pose alone
     write_video(tmp_path / "clip.mp4", render_case(case, 256), motion.fps)
     wrong = Motion(motion.rotations[:, :2], motion.root_translation, motion.fps)
     with pytest.raises(ValueError, match="the initial motion has 2 joints"):
@@ -91,12 +91,12 @@ def test_a_fit_given_the_true_motion_as_a_start_keeps_it(tmp_path):
 def test_a_stage_whose_lr_blows_up_still_fits_after_its_resets():
     """At 30x the first stage's lr the steps blow the loss up and the best-state reset fires; each reset lowers the
     lr, so the stage still fits the tube (kept at one lr, the stage ended far off). With Charbonnier tracks: under
-    the Cauchy penalty the loss does not blow up at this lr (15.2 % either way), so no reset fires."""
+    the Cauchy penalty the loss does not blow up at this lr (2.1 %), so no reset fires."""
     config = AnimateConfig(work_side=256, samples=800, optimize=Config(
         stages=(Stage(64, 800, 100, 1.0),), starts=((),), stitch=0, track_scale=None))
     r = run_case(tube_case(seconds=1.0), size=256, config=config)
-    assert r["iou"] > 0.8  # measured 0.89; 0.50 with reset_lr_decay=1
-    assert r["joint_error_pct"] < 13.0  # measured 9.7 %; 64 % with reset_lr_decay=1
+    assert r["iou"] > 0.8  # measured 0.93; 0.58 with reset_lr_decay=1
+    assert r["joint_error_pct"] < 6.0  # measured 1.7 %; 10.4 % with reset_lr_decay=1
 
 
 def test_progress_and_cancellation(tmp_path):
