@@ -62,7 +62,7 @@ class Cancelled(RuntimeError):
 @dataclass(frozen=True)
 class Stage:
     """``mask_side`` long side of the masks in pixels; ``samples`` silhouette samples used; ``iterations``;
-    ``lr`` peak learning rate; ``priors`` scales the temporal priors' weights (smooth, coherence, root);
+    ``lr`` peak learning rate; ``priors`` scales the priors' weights (smooth, coherence, root, root depth);
     ``aperture``: measure the tracks with the observations' ``track_metric`` (otherwise in plain pixels)."""
 
     mask_side: int
@@ -102,7 +102,9 @@ class Weights:
     # bench, seeds 0-4, against none: 1.444 / 1.399 / 1.420 / 1.468 / 1.424 to 1.228 / 1.160 / 1.183 / 1.194 /
     # 1.196 % (mean 1.431 to 1.192; Character 3.02 to 2.39, Enemy_Flying 2.95 to 2.47, Horse 1.52 to 1.27, Fox
     # 2.29 to 2.12, Crab 0.67 to 0.51; the fish, whose roots lunge, as well: Koi 0.43 to 0.33, Tuna 0.82 to 0.70,
-    # its seed 0 the one fit of 45 worse, 0.64 to 0.73), IoU 0.972 both. 10: the Character 3.77 with seed 0
+    # its seed 0 the one fit of 45 worse, 0.64 to 0.73), IoU 0.972 both, the timing clip 50.4 to 50.7 s; the
+    # demos' IoU against their video masks 0.978 / 0.949 to 0.977 / 0.947. 10, on the Character with seeds
+    # 0 / 1, Koi and Enemy_Flying with seed 0: 3.77 / 2.40, 0.35, 2.65 % against 30's 2.25 / 2.43, 0.30, 2.78
     root_depth: float = 30.0
 
 
@@ -320,7 +322,7 @@ def optimize(joints: np.ndarray, parents: list[int], samples: SurfacePoints, tra
         return w.track * terms["track"] + w.outside * terms["outside"] + w.coverage * terms["coverage"]
 
     def prior_terms(qf: torch.Tensor, tf: torch.Tensor) -> dict[str, torch.Tensor]:
-        """qf (T, J, 4), tf (T, 3) -> the paper's temporal priors."""
+        """qf (T, J, 4), tf (T, 3) -> the paper's temporal priors and the root's depth prior."""
         return {"rotation": losses.rotation_smoothness(qf[:, 1:]) + 10.0 * losses.rotation_acceleration(qf[:, 1:]),
                 "coherence": losses.coherence(qf, parents),
                 "root": losses.translation_smoothness(tf) + losses.rotation_smoothness(qf[:, 0]),
