@@ -11,9 +11,10 @@ j = k // 4 is being written, slot k mod 4):
   values 1..j (a parent among the joints already generated).
 
 So every finished sequence decodes to a tree with the root at 0 and ``parents[j] < j``, and no generation can fail.
-Decoding: ``greedy`` (default, as the official demo), ``sample`` (temperature / top-k, seeded) or ``beam``; all with
-the KV cache (``use_cache=False`` recomputes the whole prefix each step, for tests and the benchmark). Indicators
-follow the canonical order (shape tokens row 0, joint j's tokens row j + 1).
+Decoding: ``greedy`` (default, as the official demo; it stops at the median length, :func:`_greedy`), ``sample``
+(temperature / top-k, seeded) or ``beam``; all with the KV cache (``use_cache=False`` recomputes the whole prefix each
+step, for tests and the benchmark). Indicators follow the canonical order (shape tokens row 0, joint j's tokens row
+j + 1).
 
 Then (:func:`tokens_to_rig`): decode at bin centres in the [-0.5, 0.5] evaluation frame, the official merge (0.0025)
 and connectivity (0.02) post-processing (services.skeleton.postprocess), breadth-first order from the root, and the
@@ -88,6 +89,24 @@ def _step(model: SkeletonModel, token: torch.Tensor, t: int, cache: KVCache) -> 
     return logits[:, -1], cache
 
 
+def _greedy(lg: torch.Tensor, survival: float) -> tuple[int, float]:
+    """Masked logits (V,) and the path's survival so far -> (greedy token, survival after this step).
+
+    At a joint boundary, where EOS competes with the coordinate bins, the skeleton stops at the median of the length
+    the model gives along the path: once the probability of having stopped at some boundary so far reaches 1/2.
+    Otherwise the likeliest bin. A plain argmax sets EOS against the single likeliest bin, so it stops while most
+    of the mass says go on (8 joints for the validation quadrupeds' 38-42); stopping only where this boundary's own
+    EOS probability passes 1/2 runs to the joint cap instead."""
+    if torch.isinf(lg[EOS]) or int(torch.isfinite(lg).sum()) == 1:
+        return int(lg.argmax()), survival
+    survival *= 1.0 - float(torch.softmax(lg, -1)[EOS])
+    if survival <= 0.5:
+        return EOS, survival
+    go_on = lg.clone()
+    go_on[EOS] = float("-inf")
+    return int(go_on.argmax()), survival
+
+
 @torch.no_grad()
 def decode(model: SkeletonModel, shape: torch.Tensor, max_joints: int | None = None, strategy: str = "greedy",
            temperature: float = 1.0, top_k: int = 0, beams: int = 4, seed: int = 0,
@@ -100,6 +119,7 @@ def decode(model: SkeletonModel, shape: torch.Tensor, max_joints: int | None = N
         return _beam(model, shape, cap, beams)
     gen = torch.Generator().manual_seed(seed)
     out: list[int] = []
+    survival = 1.0  # greedy: the probability, along this path, that the skeleton goes on past the last boundary
     if use_cache:
         logits, cache = _prefill(model, shape)
     else:
@@ -108,7 +128,7 @@ def decode(model: SkeletonModel, shape: torch.Tensor, max_joints: int | None = N
         mask = torch.as_tensor(allowed_tokens(out, cap), device=logits.device)
         lg = logits[0].float().masked_fill(~mask, float("-inf"))
         if strategy == "greedy":
-            tok = int(lg.argmax())
+            tok, survival = _greedy(lg, survival)
         elif strategy == "sample":
             lg = lg / max(temperature, 1e-6)
             if top_k > 0:

@@ -5,12 +5,12 @@ import pytest
 import torch
 import trimesh
 
-from services.skeleton.generate import allowed_tokens, decode, generate_rig, shape_input, tokens_to_skeleton
+from services.skeleton.generate import _greedy, allowed_tokens, decode, generate_rig, shape_input, tokens_to_skeleton
 from services.skeleton.model import SkeletonModel, SkeletonModelConfig
 from services.skeleton.ordering import build_sequence, canonicalize
 from services.geometry.surface_samples import farthest_point_indices
 from services.skeleton.shape_encoder import ShapeEncoder, ShapeEncoderConfig, to_encoder_frame
-from services.skeleton.tokenizer import BOS, EOS, OFFSET, decode_joints
+from services.skeleton.tokenizer import BOS, EOS, OFFSET, VOCAB_SIZE, decode_joints
 
 torch.set_num_threads(1)
 
@@ -131,6 +131,27 @@ def test_grammar_forbids_duplicate_joints_even_when_the_logits_want_them():
     joints, _ = decode_joints(out)
     assert len(joints) == cap
     assert len({tuple(j) for j in np.round(joints, 6)}) == cap
+
+
+def test_greedy_stops_at_the_median_length_not_at_the_likeliest_token():
+    """EOS at 0.3 against 100 bins sharing 0.7: a plain argmax would stop; greedy goes on to the likeliest bin, and
+    stops at the next boundary that brings the chance of having stopped to 1/2 (1 - 0.7 * 0.7 = 0.51)."""
+    def boundary(p_eos, best_bin):
+        p = np.full(VOCAB_SIZE, 0.0)
+        p[EOS], p[OFFSET:OFFSET + 100] = p_eos, (1 - p_eos) / 100
+        p[best_bin] += 1e-3
+        lg = torch.tensor(np.log(np.maximum(p, 1e-30)), dtype=torch.float32)
+        return lg.masked_fill(torch.as_tensor(p == 0), float("-inf"))
+
+    first = boundary(0.3, OFFSET + 7)
+    assert int(first.argmax()) == EOS
+    tok, survival = _greedy(first, 1.0)
+    assert tok == OFFSET + 7 and survival == pytest.approx(0.7, abs=1e-3)
+    assert _greedy(boundary(0.3, OFFSET + 9), survival)[0] == EOS
+    assert _greedy(boundary(0.1, OFFSET + 9), survival)[0] == OFFSET + 9  # 1 - 0.7 * 0.9 < 1/2
+    coord = torch.full((VOCAB_SIZE,), float("-inf"))
+    coord[OFFSET + 3:OFFSET + 6] = torch.tensor([0.0, 2.0, 1.0])  # no EOS allowed: plain argmax, survival kept
+    assert _greedy(coord, 0.6) == (OFFSET + 4, 0.6)
 
 
 def test_random_model_generation_is_valid_with_all_strategies():
