@@ -11,10 +11,10 @@ j = k // 4 is being written, slot k mod 4):
   values 1..j (a parent among the joints already generated).
 
 So every finished sequence decodes to a tree with the root at 0 and ``parents[j] < j``, and no generation can fail.
-Decoding: ``greedy`` (default, as the official demo; it stops at the median length, :func:`_greedy`), ``sample``
-(temperature / top-k, seeded) or ``beam``; all with the KV cache (``use_cache=False`` recomputes the whole prefix each
-step, for tests and the benchmark). Indicators follow the canonical order (shape tokens row 0, joint j's tokens row
-j + 1).
+Decoding: ``greedy`` (default, as the official demo, except that it stops at the median length: :func:`_greedy`),
+``sample`` (temperature / top-k, seeded) or ``beam``; all with the KV cache (``use_cache=False`` recomputes the whole
+prefix each step, for tests and the benchmark). Indicators follow the canonical order (shape tokens row 0, joint j's
+tokens row j + 1).
 
 Then (:func:`tokens_to_rig`): decode at bin centres in the [-0.5, 0.5] evaluation frame, the official merge (0.0025)
 and connectivity (0.02) post-processing (services.skeleton.postprocess), breadth-first order from the root, and the
