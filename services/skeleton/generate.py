@@ -97,7 +97,7 @@ def _greedy(lg: torch.Tensor, survival: float) -> tuple[int, float]:
     Otherwise the likeliest bin. A plain argmax sets EOS against the single likeliest bin, so it stops while most
     of the mass says go on (8 joints for the validation quadrupeds' 38-42); stopping only where this boundary's own
     EOS probability passes 1/2 runs to the joint cap instead."""
-    if torch.isinf(lg[EOS]) or int(torch.isfinite(lg).sum()) == 1:
+    if torch.isinf(lg[EOS]):
         return int(lg.argmax()), survival
     survival *= 1.0 - float(torch.softmax(lg, -1)[EOS])
     if survival <= 0.5:

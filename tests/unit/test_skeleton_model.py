@@ -152,6 +152,9 @@ def test_greedy_stops_at_the_median_length_not_at_the_likeliest_token():
     coord = torch.full((VOCAB_SIZE,), float("-inf"))
     coord[OFFSET + 3:OFFSET + 6] = torch.tensor([0.0, 2.0, 1.0])  # no EOS allowed: plain argmax, survival kept
     assert _greedy(coord, 0.6) == (OFFSET + 4, 0.6)
+    only_eos = torch.full((VOCAB_SIZE,), float("-inf"))
+    only_eos[EOS] = 0.0  # the joint cap: EOS is the one token allowed, whatever the survival
+    assert _greedy(only_eos, 0.99)[0] == EOS
 
 
 def test_random_model_generation_is_valid_with_all_strategies():
